@@ -1,0 +1,3 @@
+from flatwm.cli import main
+
+raise SystemExit(main())

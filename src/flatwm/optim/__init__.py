@@ -1,0 +1,5 @@
+"""Sharpness-aware optimisation: the SAM/ASAM optimizer and SAM on one term of a loss."""
+
+from flatwm.optim.sam import SAM, perturbation, perturbed, sam_objective, term_perturbation
+
+__all__ = ["SAM", "perturbation", "perturbed", "sam_objective", "term_perturbation"]
