@@ -33,7 +33,9 @@ def loss_of(model: nn.Module, params: dict[str, Tensor] | None, x: Tensor, y: Te
 # ---- the oracle: SAM and four base optimizers, written out on dicts of tensors -------------
 
 
-def oracle_perturbation(w: dict[str, Tensor], g: dict[str, Tensor], rho: float, adaptive: bool, eta: float) -> dict[str, Tensor]:
+def oracle_perturbation(
+    w: dict[str, Tensor], g: dict[str, Tensor], rho: float, adaptive: bool, eta: float
+) -> dict[str, Tensor]:
     t = {k: (w[k].abs() + eta) if adaptive else torch.ones_like(w[k]) for k in w}
     norm = math.sqrt(sum(float(((t[k] * g[k]) ** 2).sum()) for k in w))
     return {k: rho * t[k] ** 2 * g[k] / (norm + 1e-12) for k in w}
@@ -71,7 +73,9 @@ class OracleBase:
         return out
 
 
-def oracle_run(kind: str, base_kw: dict, rho: float, adaptive: bool, eta: float, steps: int = STEPS) -> dict[str, Tensor]:
+def oracle_run(
+    kind: str, base_kw: dict, rho: float, adaptive: bool, eta: float, steps: int = STEPS
+) -> dict[str, Tensor]:
     model = make_model()
     x, y = make_data()
     w = {k: v.detach().clone() for k, v in model.named_parameters()}
@@ -182,7 +186,9 @@ def test_perturbation_norm_and_exact_restore(adaptive: bool) -> None:
         scaled = [ei / w.abs() for ei, w in zip(e, before)]
     else:  # ||e|| = rho, over both parameter groups together
         scaled = e
-    assert math.isclose(math.sqrt(sum(float((s**2).sum()) for s in scaled)), 0.3, rel_tol=1e-9)  # up to the 1e-12 in the denominator
+    assert math.isclose(
+        math.sqrt(sum(float((s**2).sum()) for s in scaled)), 0.3, rel_tol=1e-9
+    )  # up to the 1e-12 in the denominator
     opt.second_step()
     # the base step starts from the restored w, bit for bit: SGD gives w - lr * grad L(w + e)
     for p, w, group_lr in zip(model.parameters(), before, [0.1, 0.1, 0.01, 0.01]):

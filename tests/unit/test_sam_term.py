@@ -37,7 +37,9 @@ def batch(seed: int = 3) -> dict[str, Tensor]:
     }
 
 
-def consistency(model: TinyWorldModel, dyn_params: dict[str, Tensor] | None, z0: Tensor, b: dict[str, Tensor]) -> Tensor:
+def consistency(
+    model: TinyWorldModel, dyn_params: dict[str, Tensor] | None, z0: Tensor, b: dict[str, Tensor]
+) -> Tensor:
     """Rolled-out latents vs encoded next observations (targets without gradient), weighted 0.5^t."""
     targets = model.encoder(b["obs"][1:]).detach()
     z, loss = z0, z0.new_zeros(())
@@ -53,7 +55,9 @@ def reward_loss(model: TinyWorldModel, b: dict[str, Tensor]) -> Tensor:
     return ((model.reward(torch.cat([z, b["action"]], -1)) - b["reward"]) ** 2).mean()
 
 
-def efficient_grads(model: TinyWorldModel, b: dict[str, Tensor], rho: float, adaptive: bool = False) -> tuple[dict[str, Tensor], dict]:
+def efficient_grads(
+    model: TinyWorldModel, b: dict[str, Tensor], rho: float, adaptive: bool = False
+) -> tuple[dict[str, Tensor], dict]:
     dyn = dict(model.dynamics.named_parameters())
     z0 = model.encoder(b["obs"][0])
     losses = {"consistency": consistency(model, None, z0, b), "reward": reward_loss(model, b)}
@@ -131,7 +135,9 @@ def test_rho_zero_skips_the_second_pass_and_equals_the_plain_loss() -> None:
     def must_not_run(p: dict[str, Tensor]) -> Tensor:
         raise AssertionError("re-evaluated with rho = 0")
 
-    total, stats = sam_objective(losses, "consistency", dict(model.dynamics.named_parameters()), must_not_run, 0.0, scales=SCALES)
+    total, stats = sam_objective(
+        losses, "consistency", dict(model.dynamics.named_parameters()), must_not_run, 0.0, scales=SCALES
+    )
     assert stats == {}
     assert torch.equal(total, 20.0 * losses["consistency"] + 0.1 * losses["reward"])
 

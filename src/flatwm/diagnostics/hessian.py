@@ -46,7 +46,9 @@ def hvp_operator(loss_fn: LossFn, params: Sequence[Tensor]) -> Matvec:
     return matvec
 
 
-def lanczos(matvec: Matvec, start: Tensor, max_steps: int, gen: torch.Generator) -> Iterator[tuple[np.ndarray, np.ndarray, float]]:
+def lanczos(
+    matvec: Matvec, start: Tensor, max_steps: int, gen: torch.Generator
+) -> Iterator[tuple[np.ndarray, np.ndarray, float]]:
     """Lanczos with full reorthogonalisation; after each step yields ``(alpha, beta, beta_next)``.
 
     ``alpha`` (m,) and ``beta`` (m-1,) define the tridiagonal ``T_m``; ``beta_next`` couples it to

@@ -44,7 +44,9 @@ def _on_sphere(vs: list[Tensor], rho: float) -> list[Tensor]:
     return [v * scale for v in vs]
 
 
-def _maximise_on_ball(objective: Objective, params: Sequence[Tensor], rho: float, steps: int, restarts: int, seed: int) -> float:
+def _maximise_on_ball(
+    objective: Objective, params: Sequence[Tensor], rho: float, steps: int, restarts: int, seed: int
+) -> float:
     gen = generator(seed)
     best = -math.inf
     for restart in range(restarts):
@@ -80,7 +82,7 @@ def first_order_sharpness(
             if not squared.requires_grad:  # loss linear in params: constant gradient norm
                 return float(squared), [torch.zeros_like(p) for p in ps]
             ascent = torch.autograd.grad(squared, ps, allow_unused=True)
-        return float(squared), [torch.zeros_like(p) if a is None else a for p, a in zip(ps, ascent)]
+        return float(squared.detach()), [torch.zeros_like(p) if a is None else a for p, a in zip(ps, ascent)]
 
     return _maximise_on_ball(objective, ps, rho, steps, restarts, seed)
 
@@ -96,6 +98,6 @@ def zeroth_order_sharpness(
 
     def objective() -> tuple[float, list[Tensor]]:
         loss, grads = gradient(loss_fn, ps)
-        return float(loss), grads
+        return float(loss.detach()), grads
 
     return _maximise_on_ball(objective, ps, rho, steps, restarts, seed) - base

@@ -59,9 +59,7 @@ def perturbation(
             trust = None
             scaled = [g.detach() for g in grads]
         device = scaled[0].device
-        norm = torch.linalg.vector_norm(
-            torch.stack([torch.linalg.vector_norm(s).to(device) for s in scaled])
-        )
+        norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(s).to(device) for s in scaled]))
         scale = rho / (norm + EPS)
         if trust is None:
             return [s * scale.to(s) for s in scaled]
@@ -232,9 +230,7 @@ def term_perturbation(
     grads = torch.autograd.grad(loss, [params[n] for n in names], retain_graph=True, allow_unused=True)
     used = [(n, g) for n, g in zip(names, grads) if g is not None]
     if not used:
-        raise ValueError(
-            f"the loss term does not depend on any of the parameters given to SAM ({names[:5]}...)"
-        )
+        raise ValueError(f"the loss term does not depend on any of the parameters given to SAM ({names[:5]}...)")
     es = perturbation([params[n] for n, _ in used], [g for _, g in used], rho, adaptive=adaptive, eta=eta)
     return {n: e for (n, _), e in zip(used, es)}
 
