@@ -124,7 +124,8 @@ def test_no_in_place_writes_and_stats() -> None:
     assert stats["sam/sharpness"] > 0  # a small ascent step raises the loss
     with torch.no_grad():
         unperturbed = float(consistency(model, None, model.encoder(b["obs"][0]), b))
-    assert math.isclose(stats["sam/consistency_perturbed"] - stats["sam/sharpness"], unperturbed, rel_tol=1e-12)
+    rise = stats["sam/sharpness"] / SCALES["consistency"]
+    assert math.isclose(stats["sam/consistency_perturbed"] - rise, unperturbed, rel_tol=1e-12)
 
 
 def test_rho_zero_skips_the_second_pass_and_equals_the_plain_loss() -> None:
@@ -158,7 +159,7 @@ def test_bad_input_is_named() -> None:
     model, b = TinyWorldModel(), batch()
     dyn = dict(model.dynamics.named_parameters())
     losses = {"consistency": consistency(model, None, model.encoder(b["obs"][0]), b), "reward": reward_loss(model, b)}
-    with pytest.raises(KeyError, match=r"'dynamic'.*\['consistency', 'reward'\]"):
+    with pytest.raises(KeyError, match=r"\['dynamic'\] not among the loss terms \['consistency', 'reward'\]"):
         sam_objective(losses, "dynamic", dyn, lambda p: losses["consistency"], 0.1)
     with pytest.raises(KeyError, match="unknown loss terms"):
         sam_objective(losses, "consistency", dyn, lambda p: losses["consistency"], 0.1, scales={"value": 1.0})

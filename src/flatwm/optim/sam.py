@@ -245,9 +245,9 @@ def perturbed(params: Mapping[str, Tensor], e: Mapping[str, Tensor]) -> dict[str
 
 def sam_objective(
     losses: Mapping[str, Tensor],
-    target: str,
+    target: str | Sequence[str],
     params: Mapping[str, Tensor],
-    reevaluate: Callable[[dict[str, Tensor]], Tensor],
+    reevaluate: Callable[[dict[str, Tensor]], Tensor | Mapping[str, Tensor]],
     rho: float,
     *,
     scales: Mapping[str, float] | None = None,
@@ -256,29 +256,52 @@ def sam_objective(
 ) -> tuple[Tensor, dict[str, float]]:
     """A scalar whose gradient is the term-targeted SAM gradient, and SAM's own statistics.
 
-    ``losses`` are the loss terms at ``w`` (DreamerV3-style, weighted by ``scales``, default 1);
-    ``reevaluate(p)`` must return the ``target`` term with ``params`` replaced by ``p``. The result
-    is ``sum_k scale_k * L_k(w)`` with the target term taken at ``w + e`` instead, ``e`` from
-    :func:`term_perturbation`. With ``rho = 0`` it is the plain weighted sum and nothing is
-    re-evaluated.
+    ``losses`` are the loss terms at ``w`` (DreamerV3-style, weighted by ``scales``, default 1).
+    ``target`` names the term SAM applies to, or several terms whose weighted sum it applies to.
+    ``reevaluate(p)`` must return the target term (a tensor; a ``{name: tensor}`` mapping when
+    ``target`` is a sequence) with ``params`` replaced by ``p``. The result is
+    ``sum_k scale_k * L_k(w)`` with the target terms taken at ``w + e`` instead, ``e`` from
+    :func:`term_perturbation` of the weighted target terms. With ``rho = 0`` it is the plain
+    weighted sum and nothing is re-evaluated. Statistics: ``sam/perturbation_norm``,
+    ``sam/<term>_perturbed`` and ``sam/sharpness`` (the rise of the weighted target terms).
     """
-    if target not in losses:
-        raise KeyError(f"SAM target term {target!r} is not among the loss terms {sorted(losses)}")
+    names = [target] if isinstance(target, str) else list(target)
+    missing = [t for t in names if t not in losses]
+    if missing or not names:
+        raise KeyError(f"SAM target term(s) {missing or names} not among the loss terms {sorted(losses)}")
     scales = dict(scales or {})
     unknown = set(scales) - set(losses)
     if unknown:
         raise KeyError(f"scales name unknown loss terms {sorted(unknown)}; terms are {sorted(losses)}")
     weight = {k: float(scales.get(k, 1.0)) for k in losses}
-    e = term_perturbation(losses[target], params, rho, adaptive=adaptive, eta=eta)
+    sam_loss = weighted_sum({k: losses[k] for k in names}, weight)
+    e = term_perturbation(sam_loss, params, rho, adaptive=adaptive, eta=eta)
+    at = dict(losses)
     stats: dict[str, float] = {}
-    target_value: Tensor = losses[target]
     if e:
-        target_value = reevaluate(perturbed(params, e))
-        with torch.no_grad():
-            stats["sam/perturbation_norm"] = float(
-                torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(v) for v in e.values()]))
-            )
-            stats[f"sam/{target}_perturbed"] = float(target_value.detach())
-            stats["sam/sharpness"] = float(target_value.detach() - losses[target].detach())
-    terms = [weight[k] * (target_value if k == target else v) for k, v in losses.items()]
-    return sum(terms[1:], terms[0]), stats
+        again = reevaluate(perturbed(params, e))
+        fresh = {names[0]: again} if isinstance(target, str) else dict(again)  # type: ignore[arg-type]
+        if set(fresh) != set(names):
+            raise KeyError(f"reevaluate returned terms {sorted(fresh)}, expected {sorted(names)}")
+        at.update(fresh)
+        stats = perturbation_stats(e, {k: losses[k] for k in names}, fresh, weight)
+    return weighted_sum(at, weight), stats
+
+
+def weighted_sum(terms: Mapping[str, Tensor], weight: Mapping[str, float]) -> Tensor:
+    parts = [weight[k] * v for k, v in terms.items()]
+    return sum(parts[1:], parts[0])
+
+
+def perturbation_stats(
+    e: Mapping[str, Tensor], before: Mapping[str, Tensor], after: Mapping[str, Tensor], weight: Mapping[str, float]
+) -> dict[str, float]:
+    """What to log about one SAM step: ``||e||``, each target term at ``w + e``, and the rise."""
+    with torch.no_grad():
+        stats = {"sam/perturbation_norm": float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(v) for v in e.values()])))}
+        rise = 0.0
+        for k in before:
+            stats[f"sam/{k}_perturbed"] = float(after[k].detach())
+            rise += weight.get(k, 1.0) * float(after[k].detach() - before[k].detach())
+        stats["sam/sharpness"] = rise
+    return stats

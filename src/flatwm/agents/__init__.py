@@ -1,0 +1,1 @@
+"""Agents: act(), update() -> metrics, state_dict()."""

@@ -1,0 +1,384 @@
+"""The TD-MPC2 agent (Hansen et al., 2024) with SAM attachable to one part of its training.
+
+The update is the official one: a latent rollout of ``horizon`` steps from the encoded first
+observation; consistency (dynamics), reward, value and termination losses with coefficients
+20 / 0.1 / 0.1 / 1 and rho^t weights; TD targets from the min of two random target Q-heads; one
+Adam step on the world model (encoder at 0.3x lr, grad-norm clip 20); then a separate policy
+step on the detached latents; then the EMA of the Q-heads. SAM (``sam.*``) changes only what
+its ``target`` names: by default the dynamics weights and the consistency loss.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from flatwm.config import ConfigError, RunConfig, choose, option
+from flatwm.optim import SAMConfig, sam_loss
+from flatwm.planners.mppi import MPPIConfig, plan, two_heads
+from flatwm.train.seeding import replayed, torch_rng_snapshot
+from flatwm.world_models.tdmpc2 import MODEL_SIZES, TDMPC2WorldModel, WorldModelDims
+
+# sam.target -> (world-model components perturbed, loss terms sharpened); the paper's Table 7
+SAM_TARGETS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "dynamics": (("dynamics",), ("consistency",)),
+    "dynamics+encoder": (("encoder", "dynamics"), ("consistency",)),
+    "reward_value": (("reward", "Qs"), ("reward", "value")),
+    "policy": (("pi",), ("policy",)),
+}
+# the paper's radius per suite (Table 4); suites it did not run use the DMC radius
+PAPER_RHO = {"dmc": 2.5e-5, "humanoidbench": 1.25e-3, "humanoidbench-sit": 5.0e-3}
+DIM_KEYS = ("enc_dim", "mlp_dim", "latent_dim", "num_enc_layers", "num_q")
+
+
+def paper_rho(task: str) -> float:
+    suite, _, name = task.partition("/")
+    if suite == "humanoidbench" and name.endswith(("sit_simple", "sit_hard", "sit-simple", "sit-hard")):
+        return PAPER_RHO["humanoidbench-sit"]
+    return PAPER_RHO.get(suite, PAPER_RHO["dmc"])
+
+
+@dataclass
+class TDMPC2Config(RunConfig):
+    # training (official names and defaults)
+    batch_size: int = option(256, "sequences per update")
+    reward_coef: float = option(0.1, "weight of the reward loss")
+    value_coef: float = option(0.1, "weight of the value loss")
+    termination_coef: float = option(1.0, "weight of the termination loss (episodic tasks)")
+    consistency_coef: float = option(20.0, "weight of the consistency (dynamics) loss")
+    rho: float = option(0.5, "temporal weight rho^t of the losses along the rollout (not SAM's radius)")
+    lr: float = option(3e-4, "Adam learning rate")
+    enc_lr_scale: float = option(0.3, "encoder learning rate as a fraction of lr")
+    grad_clip_norm: float = option(20.0, "gradient-norm clip for the world model and the policy")
+    tau: float = option(0.01, "EMA rate of the target Q-heads and of the value scale")
+    discount_denom: float = option(5.0, "discount = (L/denom - 1) / (L/denom) for episode length L")
+    discount_min: float = option(0.95, "lower clip of the discount")
+    discount_max: float = option(0.995, "upper clip of the discount")
+    buffer_size: int = option(1_000_000, "replay capacity in steps (min with steps)")
+    seed_steps: int = option(-1, "random-action steps before learning; -1: max(1000, 5 x episode length)")
+    # planning
+    mpc: bool = option(True, "plan with MPPI; false acts with the policy prior")
+    iterations: int = option(6, "MPPI iterations (+2 when the action has >= 20 dimensions)")
+    num_samples: int = option(512, "MPPI samples per iteration")
+    num_elites: int = option(64, "MPPI elites")
+    num_pi_trajs: int = option(24, "policy-prior trajectories among the samples")
+    horizon: int = option(3, "planning and training rollout horizon")
+    min_std: float = option(0.05, "MPPI minimum std")
+    max_std: float = option(2.0, "MPPI maximum (initial) std")
+    temperature: float = option(0.5, "MPPI temperature")
+    # actor
+    log_std_min: float = option(-10.0, "policy log-std lower bound")
+    log_std_max: float = option(2.0, "policy log-std upper bound")
+    entropy_coef: float = option(1e-4, "policy entropy coefficient")
+    # critic
+    num_bins: int = option(101, "two-hot bins")
+    vmin: float = option(-10.0, "lowest bin (symlog space)")
+    vmax: float = option(10.0, "highest bin (symlog space)")
+    # architecture
+    model_size: int = option(5, "official size preset: 1, 5, 19, 48 or 317 (millions of parameters)")
+    num_enc_layers: int = option(-1, "encoder layers; -1: from model_size")
+    enc_dim: int = option(-1, "encoder width; -1: from model_size")
+    mlp_dim: int = option(-1, "width of dynamics, reward, Q and policy MLPs; -1: from model_size")
+    latent_dim: int = option(-1, "latent size; -1: from model_size")
+    num_q: int = option(-1, "Q-heads; -1: from model_size")
+    dropout: float = option(0.01, "dropout in the first layer of each Q-head")
+    simnorm_dim: int = option(8, "SimNorm group size")
+    episodic: str = option("auto", "termination head: true, false, or auto (from the environment)")
+    # SAM
+    sam: SAMConfig = option(SAMConfig(rho=-1.0), "SAM on one part of training (sam.rho=-1: the paper's radius)")
+
+    def __post_init__(self) -> None:
+        if self.model_size not in MODEL_SIZES:
+            raise ConfigError(f"model_size must be one of {sorted(MODEL_SIZES)}, got {self.model_size!r}")
+        for key in DIM_KEYS:
+            if getattr(self, key) == -1:
+                setattr(self, key, MODEL_SIZES[self.model_size][key])
+        choose("sam.target", self.sam.target, list(SAM_TARGETS))
+        choose("episodic", str(self.episodic).lower(), ["auto", "true", "false"])
+        if self.sam.rho < 0:
+            self.sam.rho = paper_rho(self.task)
+        if self.latent_dim % self.simnorm_dim:
+            raise ConfigError(f"latent_dim {self.latent_dim} must be a multiple of simnorm_dim {self.simnorm_dim}")
+        if self.num_q < 2:
+            raise ConfigError(f"num_q must be >= 2 (targets use the min of two heads), got {self.num_q}")
+        if self.num_elites > self.num_samples or self.num_pi_trajs >= self.num_samples:
+            raise ConfigError(
+                f"need num_elites <= num_samples and num_pi_trajs < num_samples, got {self.num_elites}, "
+                f"{self.num_pi_trajs}, {self.num_samples}"
+            )
+
+
+def discount_for(episode_length: int, cfg: TDMPC2Config) -> float:
+    frac = episode_length / cfg.discount_denom
+    return min(max((frac - 1) / frac, cfg.discount_min), cfg.discount_max)
+
+
+class RunningScale:
+    """EMA of the 5-95 percentile range of the policy's Q estimates (at least 1)."""
+
+    def __init__(self, tau: float, device: torch.device) -> None:
+        self.tau = tau
+        self.value = torch.ones((), device=device)
+
+    def update(self, x: Tensor) -> None:
+        q = torch.quantile(x.detach().flatten().float(), torch.tensor([0.05, 0.95], device=x.device))
+        self.value = torch.lerp(self.value, (q[1] - q[0]).clamp(min=1.0).to(self.value), self.tau)
+
+    def __call__(self, x: Tensor) -> Tensor:
+        return x / self.value
+
+
+class TDMPC2Agent:
+    def __init__(self, cfg: TDMPC2Config, obs_dim: int, action_dim: int, episode_length: int, episodic: bool, device: torch.device) -> None:
+        self.cfg, self.device = cfg, device
+        self.dims = WorldModelDims(
+            obs_dim=obs_dim,
+            action_dim=action_dim,
+            latent_dim=cfg.latent_dim,
+            enc_dim=cfg.enc_dim,
+            num_enc_layers=cfg.num_enc_layers,
+            mlp_dim=cfg.mlp_dim,
+            num_q=cfg.num_q,
+            num_bins=cfg.num_bins,
+            vmin=cfg.vmin,
+            vmax=cfg.vmax,
+            simnorm_dim=cfg.simnorm_dim,
+            dropout=cfg.dropout,
+            log_std_min=cfg.log_std_min,
+            log_std_max=cfg.log_std_max,
+            episodic=episodic,
+        )
+        self.model = TDMPC2WorldModel(self.dims).to(device).eval()
+        m = self.model
+        groups = [
+            {"params": list(m.encoder.parameters()), "lr": cfg.lr * cfg.enc_lr_scale},
+            {"params": list(m.dynamics.parameters())},
+            {"params": list(m.reward_head.parameters())},
+            {"params": list(m.termination_head.parameters()) if m.termination_head is not None else []},
+            {"params": list(m.Qs.parameters())},
+        ]
+        self.optim = torch.optim.Adam(groups, lr=cfg.lr)
+        self.pi_optim = torch.optim.Adam(m.pi_head.parameters(), lr=cfg.lr, eps=1e-5)
+        self.scale = RunningScale(cfg.tau, device)
+        self.discount = discount_for(episode_length, cfg)
+        self.mppi = MPPIConfig(
+            horizon=cfg.horizon,
+            iterations=cfg.iterations + 2 * int(action_dim >= 20),
+            num_samples=cfg.num_samples,
+            num_elites=cfg.num_elites,
+            num_pi_trajs=cfg.num_pi_trajs,
+            min_std=cfg.min_std,
+            max_std=cfg.max_std,
+            temperature=cfg.temperature,
+        )
+        self._prev_mean: Tensor | None = None
+        self.updates = 0
+
+    # ---- acting ---------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def act(self, obs: Tensor, t0: bool, eval_mode: bool) -> Tensor:
+        z = self.model.encode(obs.to(self.device, torch.float32).unsqueeze(0))
+        if self.cfg.mpc:
+            action, self._prev_mean = plan(self.model, z, None if t0 else self._prev_mean, self.mppi, self.discount, eval_mode)
+            return action.cpu()
+        action, info = self.model.pi(z)
+        return (info["mean"] if eval_mode else action)[0].cpu()
+
+    @torch.no_grad()
+    def value_estimate(self, obs: Tensor) -> float:
+        """V-hat(s) = the mean over Q-heads of Q(z, mean policy action), z the encoded ``obs``."""
+        z = self.model.encode(obs.to(self.device, torch.float32).unsqueeze(0))
+        _, info = self.model.pi(z)
+        return float(self.model.two_hot.decode(self.model.Q(z, info["mean"])).mean())
+
+    # ---- learning -------------------------------------------------------------------------
+
+    def _params(self, components: tuple[str, ...]) -> dict[str, Tensor]:
+        """Flat ``{component/name: tensor}`` of the named components' live parameters."""
+        return {f"{c}/{n}": p for c in components for n, p in self.model.component(c).named_parameters()}
+
+    @staticmethod
+    def _split(params: Mapping[str, Tensor] | None) -> dict[str, dict[str, Tensor]]:
+        out: dict[str, dict[str, Tensor]] = {}
+        for key, value in (params or {}).items():
+            component, _, name = key.partition("/")
+            out.setdefault(component, {})[name] = value
+        return out
+
+    def _weights(self, horizon: int) -> list[float]:
+        return [self.cfg.rho**t for t in range(horizon)]
+
+    @torch.no_grad()
+    def _targets(self, batch: dict[str, Tensor], enc: dict[str, Tensor] | None) -> tuple[Tensor, Tensor]:
+        """Encoded next observations and TD targets r + discount * (1 - term) * min of two target heads."""
+        m = self.model
+        next_z = m.encode(batch["obs"][1:], enc)
+        action, _ = m.pi(next_z)
+        q = m.Q_value(next_z, action, two_heads(self.cfg.num_q), "min", target=True)
+        return next_z, batch["reward"] + self.discount * (1 - batch["terminated"]) * q
+
+    def _consistency(self, z0: Tensor, batch: dict[str, Tensor], next_z: Tensor, dyn: dict[str, Tensor] | None) -> tuple[Tensor, Tensor]:
+        zs, z, loss = [z0], z0, z0.new_zeros(())
+        for t, w in enumerate(self._weights(batch["action"].shape[0])):
+            z = self.model.next(z, batch["action"][t], dyn)
+            loss = loss + F.mse_loss(z, next_z[t]) * w
+            zs.append(z)
+        return loss / len(zs[1:]), torch.stack(zs)
+
+    def _head_losses(
+        self, zs: Tensor, batch: dict[str, Tensor], td: Tensor, p: dict[str, dict[str, Tensor]]
+    ) -> dict[str, Tensor]:
+        m, h = self.model, batch["action"].shape[0]
+        weights = zs.new_tensor(self._weights(h))
+        reward_ce = m.two_hot.cross_entropy(m.reward(zs[:-1], batch["action"], p.get("reward")), batch["reward"])
+        qs = m.Q(zs[:-1], batch["action"], params=p.get("Qs"))  # (num_q, H, B, bins)
+        value_ce = m.two_hot.cross_entropy(qs, td.unsqueeze(0).expand(qs.shape[0], *td.shape))
+        out = {
+            "reward": (reward_ce.mean(dim=(1, 2)) * weights).sum() / h,
+            "value": (value_ce.mean(dim=(2, 3)) * weights).sum() / (h * qs.shape[0]),
+        }
+        if m.termination_head is not None:
+            logits = m.termination(zs[1:], p.get("termination"))
+            out["termination"] = F.binary_cross_entropy_with_logits(logits, batch["terminated"])
+        return out
+
+    def _model_losses(
+        self, batch: dict[str, Tensor], flat: Mapping[str, Tensor] | None
+    ) -> tuple[dict[str, Tensor], dict[str, Any]]:
+        """Every world-model loss term from scratch, with any components replaced by ``flat``."""
+        p = self._split(flat)
+        next_z, td = self._targets(batch, p.get("encoder"))
+        z0 = self.model.encode(batch["obs"][0], p.get("encoder"))
+        consistency, zs = self._consistency(z0, batch, next_z, p.get("dynamics"))
+        heads_rng = torch_rng_snapshot(self.device)
+        terms = {"consistency": consistency, **self._head_losses(zs, batch, td, p)}
+        return terms, {"z0": z0, "zs": zs, "next_z": next_z, "td": td, "heads_rng": heads_rng}
+
+    def _scales(self, terms: Mapping[str, Tensor]) -> dict[str, float]:
+        c = self.cfg
+        all_scales = {"consistency": c.consistency_coef, "reward": c.reward_coef, "value": c.value_coef, "termination": c.termination_coef}
+        return {k: all_scales[k] for k in terms}
+
+    def _reevaluate_terms(self, batch: dict[str, Tensor], cache: dict[str, Any]):  # noqa: ANN202
+        """The target terms alone at perturbed weights, reusing everything else from the first pass."""
+        components, _ = SAM_TARGETS[self.cfg.sam.target]
+
+        def again(flat: dict[str, Tensor]) -> dict[str, Tensor]:
+            p = self._split(flat)
+            if "dynamics" in components:
+                z0, next_z = cache["z0"], cache["next_z"]
+                if "encoder" in components:  # the latents and their targets move with the encoder
+                    z0 = self.model.encode(batch["obs"][0], p["encoder"])
+                    with torch.no_grad():
+                        next_z = self.model.encode(batch["obs"][1:], p["encoder"])
+                return {"consistency": self._consistency(z0, batch, next_z, p["dynamics"])[0]}
+            with replayed(cache["heads_rng"]):  # the same dropout masks as the first pass
+                heads = self._head_losses(cache["zs"], batch, cache["td"], p)
+            return {"reward": heads["reward"], "value": heads["value"]}
+
+        return again
+
+    def update(self, batch: dict[str, Tensor]) -> dict[str, float]:
+        """One TD-MPC2 update on a replay batch (time-major, see EpisodeBuffer.sample)."""
+        cfg, m = self.cfg, self.model
+        batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
+        sam = cfg.sam
+        components, target_terms = SAM_TARGETS[sam.target]
+        m.train()
+        start_rng = torch_rng_snapshot(self.device)
+        terms, cache = self._model_losses(batch, None)
+        scales = self._scales(terms)
+        sam_stats: dict[str, float] = {}
+        if sam.target == "policy":
+            total = sum(scales[k] * v for k, v in terms.items())
+        else:
+
+            def recompute_all(flat: dict[str, Tensor]) -> dict[str, Tensor]:
+                with replayed(start_rng):
+                    return self._model_losses(batch, flat)[0]
+
+            total, sam_stats = sam_loss(
+                sam,
+                self.updates,
+                terms,
+                scales,
+                target_terms,
+                self._params(components),
+                self._reevaluate_terms(batch, cache),
+                recompute_all,
+            )
+        self.optim.zero_grad(set_to_none=True)
+        total.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(m.parameters(), cfg.grad_clip_norm)
+        self.optim.step()
+        pi_info = self._update_pi(cache["zs"].detach())
+        sam_stats.update(pi_info.pop("sam", {}))
+        m.soft_update_target_Q(cfg.tau)
+        m.eval()
+        self.updates += 1
+        info = {f"{k}_loss": float(v.detach()) for k, v in terms.items()}
+        info.update(total_loss=float(total.detach()), grad_norm=float(grad_norm), **pi_info, **sam_stats)
+        return info
+
+    def _policy_loss(self, zs: Tensor, eps: Tensor, heads: list[int], pi: dict[str, Tensor] | None, update_scale: bool) -> tuple[Tensor, dict[str, Tensor]]:
+        action, info = self.model.pi(zs, eps, pi)
+        qs = self.model.Q_value(zs, action, heads, "avg", detach=True)
+        if update_scale:
+            self.scale.update(qs[0])
+        qs = self.scale(qs)
+        weights = zs.new_tensor(self._weights(zs.shape[0]))
+        loss = (-(self.cfg.entropy_coef * info["scaled_entropy"] + qs).mean(dim=(1, 2)) * weights).mean()
+        return loss, info
+
+    def _update_pi(self, zs: Tensor) -> dict[str, Any]:
+        cfg = self.cfg
+        # draw the noise and the head pair once, so a SAM pass sees the same objective
+        eps = torch.randn(*zs.shape[:-1], self.dims.action_dim, device=zs.device, dtype=zs.dtype)
+        heads = two_heads(cfg.num_q)
+        rng = torch_rng_snapshot(self.device)
+        loss, info = self._policy_loss(zs, eps, heads, None, update_scale=True)
+        total, stats = loss, {}
+        if cfg.sam.target == "policy":
+
+            def again(flat: dict[str, Tensor]) -> dict[str, Tensor]:
+                with replayed(rng):  # the same Q dropout masks
+                    return {"policy": self._policy_loss(zs, eps, heads, self._split(flat)["pi"], update_scale=False)[0]}
+
+            total, stats = sam_loss(cfg.sam, self.updates, {"policy": loss}, {"policy": 1.0}, ("policy",), self._params(("pi",)), again, again)
+        self.pi_optim.zero_grad(set_to_none=True)
+        total.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.model.pi_head.parameters(), cfg.grad_clip_norm)
+        self.pi_optim.step()
+        return {
+            "pi_loss": float(loss.detach()),
+            "pi_grad_norm": float(grad_norm),
+            "pi_entropy": float(info["entropy"].detach().mean()),
+            "pi_scale": float(self.scale.value),
+            "sam": stats,
+        }
+
+    # ---- state ----------------------------------------------------------------------------
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "model": self.model.state_dict(),
+            "optim": self.optim.state_dict(),
+            "pi_optim": self.pi_optim.state_dict(),
+            "scale": self.scale.value.detach().cpu(),
+            "prev_mean": None if self._prev_mean is None else self._prev_mean.cpu(),
+            "updates": self.updates,
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.model.load_state_dict(state["model"])
+        self.optim.load_state_dict(state["optim"])
+        self.pi_optim.load_state_dict(state["pi_optim"])
+        self.scale.value = state["scale"].to(self.device)
+        self._prev_mean = None if state["prev_mean"] is None else state["prev_mean"].to(self.device)
+        self.updates = int(state["updates"])

@@ -1,0 +1,5 @@
+"""Replay buffers."""
+
+from flatwm.buffers.episodes import EpisodeBuffer
+
+__all__ = ["EpisodeBuffer"]

@@ -1,0 +1,152 @@
+"""Typed configs: dataclasses with help strings, filled from ``key=value`` overrides.
+
+Overrides use dotted keys for nested sections (``sam.rho=2.5e-5``) and YAML values
+(``resume=true``, ``seed=3``). Unknown keys and ill-typed values are refused with the nearest
+valid names, before anything runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import typing
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any, TypeVar
+
+from omegaconf import OmegaConf
+from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
+
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    """A bad key or value in a config override."""
+
+
+def option(default: Any, help: str, **kwargs: Any) -> Any:
+    """A dataclass field with a help string (shown by ``flatwm train --help``)."""
+    if isinstance(default, (list, dict)):
+        return dataclasses.field(default_factory=lambda: default, metadata={"help": help}, **kwargs)
+    if dataclasses.is_dataclass(default):
+        return dataclasses.field(default_factory=lambda: dataclasses.replace(default), metadata={"help": help}, **kwargs)
+    return dataclasses.field(default=default, metadata={"help": help}, **kwargs)
+
+
+def parse_overrides(args: Iterable[str]) -> dict[str, Any]:
+    """``["a=1", "sam.rho=1e-3"]`` -> ``{"a": 1, "sam.rho": 0.001}`` (values parsed as YAML)."""
+    out: dict[str, Any] = {}
+    for arg in args:
+        key, sep, value = arg.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"expected key=value, got {arg!r}")
+        out[key.strip()] = OmegaConf.from_dotlist([f"v={value}"])["v"] if value != "" else ""
+    return out
+
+
+def _sections(cls: type) -> list[tuple[str, Any]]:
+    """``(name, type)`` of each field, with string annotations resolved."""
+    hints = typing.get_type_hints(cls)
+    return [(f.name, hints[f.name]) for f in dataclasses.fields(cls)]
+
+
+def flat_keys(cls: type, prefix: str = "") -> list[str]:
+    """Every settable key, nested sections flattened with dots."""
+    keys: list[str] = []
+    for name, kind in _sections(cls):
+        if dataclasses.is_dataclass(kind):
+            keys += flat_keys(kind, prefix + name + ".")
+        else:
+            keys.append(prefix + name)
+    return keys
+
+
+def build(cls: type[T], overrides: Mapping[str, Any], base: Mapping[str, Any] | None = None) -> T:
+    """An instance of the dataclass ``cls``: defaults, then ``base`` (e.g. a preset), then ``overrides``."""
+    valid = flat_keys(cls)
+    for key in [*(base or {}), *overrides]:
+        if key not in valid:
+            near = difflib.get_close_matches(key, valid, n=3, cutoff=0.5)
+            hint = f"; did you mean {', '.join(near)}?" if near else f"; valid keys: {', '.join(valid)}"
+            raise ConfigError(f"unknown config key {key!r} for {cls.__name__}{hint}")
+    schema = OmegaConf.structured(cls)
+    try:
+        for layer in (base or {}), overrides:
+            if layer:
+                schema = OmegaConf.merge(schema, OmegaConf.from_dotlist([f"{k}={_yaml(v)}" for k, v in layer.items()]))
+        return OmegaConf.to_object(schema)  # type: ignore[return-value]
+    except (ValidationError, ConfigKeyError) as err:
+        raise ConfigError(f"bad value for {err.full_key!r}: {err.msg}") from None
+    except OmegaConfBaseException as err:
+        raise ConfigError(str(err)) from None
+
+
+def _yaml(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if value is None:
+        return "null"
+    return str(value)
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(cls: type[T], data: Mapping[str, Any]) -> T:
+    """Rebuild a config saved with :func:`to_dict` (unknown keys refused as in :func:`build`)."""
+    flat: dict[str, Any] = {}
+
+    def walk(d: Mapping[str, Any], prefix: str) -> None:
+        for k, v in d.items():
+            if isinstance(v, Mapping):
+                walk(v, prefix + k + ".")
+            else:
+                flat[prefix + k] = v
+
+    walk(data, "")
+    return build(cls, flat)
+
+
+def help_lines(cls: type, prefix: str = "") -> list[str]:
+    """``key (type, default): help`` for every field, nested sections flattened with dots."""
+    lines = []
+    instance = cls()
+    for f, (name, kind) in zip(dataclasses.fields(cls), _sections(cls)):
+        if dataclasses.is_dataclass(kind):
+            lines += help_lines(kind, prefix + name + ".")
+            continue
+        kind_name = getattr(kind, "__name__", str(kind))
+        lines.append(f"  {prefix + name} ({kind_name}, default {getattr(instance, name)!r}): {f.metadata.get('help', '')}")
+    return lines
+
+
+def choose(name: str, value: str, allowed: Sequence[str]) -> str:
+    """Refuse ``value`` unless it is one of ``allowed``, naming the nearest."""
+    if value not in allowed:
+        near = difflib.get_close_matches(str(value), list(allowed), n=1)
+        hint = f" (did you mean {near[0]!r}?)" if near else ""
+        raise ConfigError(f"{name} must be one of {list(allowed)}, got {value!r}{hint}")
+    return value
+
+
+@dataclasses.dataclass
+class RunConfig:
+    """What every training run has, whatever the agent."""
+
+    agent: str = option("tdmpc2", "which agent to train")
+    task: str = option("dmc/dog-run", "<suite>/<name>, e.g. dmc/dog-run, gym/Pendulum-v1")
+    seed: int = option(1, "random seed (environment, weights, replay, planning)")
+    steps: int = option(10_000_000, "environment steps (agent decisions) to train for")
+    eval_freq: int = option(50_000, "evaluate every this many steps (at the next episode boundary)")
+    eval_episodes: int = option(10, "episodes per evaluation")
+    exp_name: str = option("default", "experiment name, part of the default run directory")
+    run_dir: str = option("", "where the run writes everything; default runs/<agent>/<task>/<seed>/<exp_name>")
+    checkpoint_freq: int = option(100_000, "checkpoint every this many steps (at episode boundaries); 0: only at the end")
+    save_buffer: bool = option(True, "include the replay buffer in checkpoints (needed for an exact resume)")
+    resume: bool = option(False, "continue the run in run_dir from its last checkpoint")
+    device: str = option("auto", "auto (cuda when available), cpu, cuda or cuda:N")
+    threads: int = option(0, "torch intra-op threads; 0 leaves torch's default")
+    progress: bool = option(True, "show a progress bar")
+    enable_wandb: bool = option(False, "also log to Weights & Biases (needs wandb installed)")
+    wandb_project: str = option("flatwm", "W&B project")
+    wandb_entity: str = option("", "W&B entity (team or user); empty: your default")

@@ -1,0 +1,81 @@
+"""DeepMind Control Suite tasks as TD-MPC2 runs them: actions scaled to [-1, 1], each repeated
+twice, 500 decisions per episode, observations flattened to float32."""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+# dm_control picks its GL backend at import; without a display, software EGL (only used to render)
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from dm_control import suite  # noqa: E402
+from dm_control.suite.wrappers import action_scale  # noqa: E402
+from torch import Tensor  # noqa: E402
+
+ACTION_REPEAT = 2
+EPISODE_STEPS = 500
+# TD-MPC2's short names for two domains
+ALIASES = {"cup": "ball_in_cup", "pointmass": "point_mass"}
+
+
+def _flat_name(domain: str, task: str) -> str:
+    short = {v: k for k, v in ALIASES.items()}.get(domain, domain)
+    return f"{short}-{task}".replace("_", "-")
+
+
+def task_names() -> list[str]:
+    return sorted(_flat_name(d, t) for d, t in suite.ALL_TASKS)
+
+
+def _parse(name: str) -> tuple[str, str]:
+    domain, _, task = name.replace("-", "_").partition("_")
+    return ALIASES.get(domain, domain), task
+
+
+class DMControlEnv:
+    episodic = False
+
+    def __init__(self, name: str, seed: int) -> None:
+        domain, task = _parse(name)
+        self.name = f"dmc/{name}"
+        self._env = action_scale.Wrapper(
+            suite.load(domain, task, task_kwargs={"random": seed}, visualize_reward=False), minimum=-1.0, maximum=1.0
+        )
+        self.obs_dim = int(sum(np.prod(v.shape) for v in self._env.observation_spec().values()))
+        self.action_dim = int(self._env.action_spec().shape[0])
+        self.max_episode_steps = EPISODE_STEPS
+        self._dtype = self._env.action_spec().dtype
+        self._t = 0
+
+    def _obs(self, observation: dict[str, np.ndarray]) -> Tensor:
+        return torch.from_numpy(np.concatenate([np.asarray(v).reshape(-1) for v in observation.values()]).astype(np.float32))
+
+    def reset(self) -> Tensor:
+        self._t = 0
+        return self._obs(self._env.reset().observation)
+
+    def step(self, action: Tensor) -> tuple[Tensor, float, bool, dict[str, float]]:
+        a = np.asarray(action, dtype=self._dtype)
+        reward = 0.0
+        for _ in range(ACTION_REPEAT):
+            step = self._env.step(a)
+            reward += float(step.reward or 0.0)
+        self._t += 1
+        done = self._t >= self.max_episode_steps or step.last()
+        return self._obs(step.observation), reward, done, {"terminated": 0.0, "success": 0.0}
+
+    def rng_state(self) -> Any:
+        return self._env.task.random.get_state()
+
+    def set_rng_state(self, state: Any) -> None:
+        self._env.task.random.set_state(state)
+
+    def close(self) -> None:
+        self._env.close()
+
+
+def make(name: str, seed: int) -> DMControlEnv:
+    return DMControlEnv(name, seed)

@@ -1,0 +1,61 @@
+"""Task names ``<suite>/<name>`` -> environments; each suite's module is imported only when used."""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+from dataclasses import dataclass
+
+from flatwm.envs.base import Env
+
+
+@dataclass(frozen=True)
+class Suite:
+    module: str
+    extra: str
+    what: str
+
+
+SUITES: dict[str, Suite] = {
+    "dmc": Suite("flatwm.envs.dmc", "dmc", "DeepMind Control Suite, e.g. dmc/dog-run"),
+    "gym": Suite("flatwm.envs.gym", "gym", "any Gymnasium environment with a Box action space, e.g. gym/Pendulum-v1"),
+}
+
+
+def _split(task: str) -> tuple[str, str]:
+    suite, sep, name = task.partition("/")
+    if not sep or not name:
+        raise ValueError(f"a task is '<suite>/<name>' with suite in {sorted(SUITES)}, got {task!r}")
+    if suite not in SUITES:
+        near = difflib.get_close_matches(suite, list(SUITES), n=1)
+        hint = f" (did you mean {near[0]!r}?)" if near else ""
+        raise ValueError(f"unknown suite {suite!r} in task {task!r}{hint}; suites: {', '.join(sorted(SUITES))}")
+    return suite, name
+
+
+def _module(suite: str):  # noqa: ANN202 - a suite module
+    spec = SUITES[suite]
+    try:
+        return importlib.import_module(spec.module)
+    except ImportError as err:
+        raise ImportError(
+            f"the {suite!r} suite needs packages that are not installed ({err.name or err}); "
+            f"install them with: pip install 'flatwm[{spec.extra}]'"
+        ) from err
+
+
+def task_names(suite: str) -> list[str]:
+    """The task names a suite knows (``<suite>/<name>``)."""
+    _split(f"{suite}/x")
+    return [f"{suite}/{n}" for n in _module(suite).task_names()]
+
+
+def make(task: str, seed: int) -> Env:
+    suite, name = _split(task)
+    module = _module(suite)
+    known = module.task_names()
+    if known and name not in known:
+        near = difflib.get_close_matches(name, known, n=3, cutoff=0.4)
+        hint = f"; did you mean {', '.join(f'{suite}/{n}' for n in near)}?" if near else ""
+        raise ValueError(f"unknown task {task!r}{hint} ({len(known)} {suite} tasks; see flatwm.envs.task_names({suite!r}))")
+    return module.make(name, seed)

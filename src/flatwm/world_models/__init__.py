@@ -1,0 +1,1 @@
+"""World models: modules with TD-MPC2's verbs (encode, next, reward, Q, pi)."""

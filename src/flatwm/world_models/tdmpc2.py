@@ -1,0 +1,212 @@
+"""TD-MPC2's implicit world model (Hansen et al., 2024), single-task, state observations.
+
+Components, as in the official implementation: a state encoder to a SimNorm latent, latent
+dynamics (SimNorm output), a reward head and an ensemble of Q-heads (dropout in their first
+layer) predicting two-hot logits, an optional termination head, and a tanh-squashed Gaussian
+policy prior. Target Q-heads are an EMA copy (not learnable, not counted).
+
+Every verb takes an optional ``params`` mapping that replaces that component's weights through
+``torch.func.functional_call``: that is how SAM re-evaluates one loss term at perturbed weights
+without writing into the live ones.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+from torch.func import functional_call
+
+from flatwm.nn import SimNorm, TwoHot, mlp, trunc_normal_init
+
+Params = Mapping[str, Tensor] | None
+
+MODEL_SIZES: dict[int, dict[str, int]] = {
+    # the official presets (parameters in millions); num_q defaults to 5
+    1: {"enc_dim": 256, "mlp_dim": 384, "latent_dim": 128, "num_enc_layers": 2, "num_q": 2},
+    5: {"enc_dim": 256, "mlp_dim": 512, "latent_dim": 512, "num_enc_layers": 2, "num_q": 5},
+    19: {"enc_dim": 1024, "mlp_dim": 1024, "latent_dim": 768, "num_enc_layers": 3, "num_q": 5},
+    48: {"enc_dim": 1792, "mlp_dim": 1792, "latent_dim": 768, "num_enc_layers": 4, "num_q": 5},
+    317: {"enc_dim": 4096, "mlp_dim": 4096, "latent_dim": 1376, "num_enc_layers": 5, "num_q": 8},
+}
+
+COMPONENTS = ("encoder", "dynamics", "reward", "termination", "pi", "Qs")
+
+
+@dataclass(frozen=True)
+class WorldModelDims:
+    obs_dim: int
+    action_dim: int
+    latent_dim: int = 512
+    enc_dim: int = 256
+    num_enc_layers: int = 2
+    mlp_dim: int = 512
+    num_q: int = 5
+    num_bins: int = 101
+    vmin: float = -10.0
+    vmax: float = 10.0
+    simnorm_dim: int = 8
+    dropout: float = 0.01
+    log_std_min: float = -10.0
+    log_std_max: float = 2.0
+    episodic: bool = False
+
+
+def _call(module: nn.Module, params: Params, *args: Tensor) -> Tensor:
+    return module(*args) if params is None else functional_call(module, dict(params), args)
+
+
+class QEnsemble(nn.Module):
+    """``num_q`` independent Q-heads; ``forward`` evaluates only the heads asked for."""
+
+    def __init__(self, heads: Sequence[nn.Module]) -> None:
+        super().__init__()
+        self.heads = nn.ModuleList(heads)
+
+    def __len__(self) -> int:
+        return len(self.heads)
+
+    def forward(self, x: Tensor, idx: Sequence[int] | None = None, params: Params = None) -> Tensor:
+        chosen = range(len(self.heads)) if idx is None else idx
+        if params is None:
+            return torch.stack([self.heads[i](x) for i in chosen])
+        outs = []
+        for i in chosen:
+            prefix = f"heads.{i}."
+            own = {k[len(prefix) :]: v for k, v in params.items() if k.startswith(prefix)}
+            outs.append(_call(self.heads[i], own or None, x))
+        return torch.stack(outs)
+
+
+class TDMPC2WorldModel(nn.Module):
+    def __init__(self, dims: WorldModelDims) -> None:
+        super().__init__()
+        self.dims = d = dims
+        za = d.latent_dim + d.action_dim
+        self.encoder = mlp(
+            d.obs_dim, [d.enc_dim] * max(d.num_enc_layers - 1, 1), d.latent_dim, act=SimNorm(d.simnorm_dim)
+        )
+        self.dynamics = mlp(za, [d.mlp_dim, d.mlp_dim], d.latent_dim, act=SimNorm(d.simnorm_dim))
+        self.reward_head = mlp(za, [d.mlp_dim, d.mlp_dim], d.num_bins)
+        self.termination_head = mlp(d.latent_dim, [d.mlp_dim, d.mlp_dim], 1) if d.episodic else None
+        self.pi_head = mlp(d.latent_dim, [d.mlp_dim, d.mlp_dim], 2 * d.action_dim)
+        self.Qs = QEnsemble([mlp(za, [d.mlp_dim, d.mlp_dim], d.num_bins, dropout=d.dropout) for _ in range(d.num_q)])
+        trunc_normal_init(self)
+        with torch.no_grad():  # zero-initialised output layers, as official: predictions start at 0
+            self.reward_head[-1].weight.zero_()
+            for head in self.Qs.heads:
+                head[-1].weight.zero_()
+        self.target_Qs = copy.deepcopy(self.Qs).requires_grad_(False)
+        self.two_hot = TwoHot(d.num_bins, d.vmin, d.vmax)
+
+    def component(self, name: str) -> nn.Module:
+        modules = {
+            "encoder": self.encoder,
+            "dynamics": self.dynamics,
+            "reward": self.reward_head,
+            "termination": self.termination_head,
+            "pi": self.pi_head,
+            "Qs": self.Qs,
+        }
+        if name not in modules:
+            raise KeyError(f"unknown world-model component {name!r}; components are {list(modules)}")
+        module = modules[name]
+        if module is None:
+            raise KeyError(f"component {name!r} exists only for episodic tasks (episodic=true)")
+        return module
+
+    def parameter_counts(self) -> dict[str, int]:
+        """Learnable parameters per component and in total (target Q-heads excluded)."""
+        counts = {
+            name: sum(p.numel() for p in self.component(name).parameters())
+            for name in COMPONENTS
+            if not (name == "termination" and self.termination_head is None)
+        }
+        counts["total"] = sum(p.numel() for p in self.parameters() if p.requires_grad)
+        return counts
+
+    def train(self, mode: bool = True) -> TDMPC2WorldModel:
+        super().train(mode)
+        self.target_Qs.train(False)  # no dropout in the targets
+        return self
+
+    @torch.no_grad()
+    def soft_update_target_Q(self, tau: float) -> None:
+        for target, live in zip(self.target_Qs.parameters(), self.Qs.parameters()):
+            target.lerp_(live, tau)
+
+    # ---- the verbs ------------------------------------------------------------------------
+
+    def encode(self, obs: Tensor, params: Params = None) -> Tensor:
+        return _call(self.encoder, params, obs)
+
+    def next(self, z: Tensor, a: Tensor, params: Params = None) -> Tensor:
+        return _call(self.dynamics, params, torch.cat([z, a], -1))
+
+    def reward(self, z: Tensor, a: Tensor, params: Params = None) -> Tensor:
+        """Two-hot logits of the one-step reward."""
+        return _call(self.reward_head, params, torch.cat([z, a], -1))
+
+    def termination(self, z: Tensor, params: Params = None) -> Tensor:
+        """Logits of the termination probability (episodic tasks only)."""
+        if self.termination_head is None:
+            raise RuntimeError("termination head requested on a non-episodic world model")
+        return _call(self.termination_head, params, z)
+
+    def pi(self, z: Tensor, eps: Tensor | None = None, params: Params = None) -> tuple[Tensor, dict[str, Tensor]]:
+        """A squashed Gaussian action (reparameterised with ``eps``, drawn if not given) and stats.
+
+        ``info`` holds the squashed ``mean``, ``log_std``, the ``entropy`` estimate and the
+        ``scaled_entropy`` (entropy times the action dimension), as the official policy prior.
+        """
+        d = self.dims
+        mean, raw_log_std = _call(self.pi_head, params, z).chunk(2, dim=-1)
+        log_std = d.log_std_min + 0.5 * (d.log_std_max - d.log_std_min) * (torch.tanh(raw_log_std) + 1)
+        if eps is None:
+            eps = torch.randn_like(mean)
+        gaussian = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1, keepdim=True)
+        action = torch.tanh(mean + eps * log_std.exp())
+        log_prob = gaussian - torch.log(torch.relu(1 - action.pow(2)) + 1e-6).sum(-1, keepdim=True)
+        # The official entropy scale: (Gaussian log-prob * action_dim) / squashed log-prob, not detached.
+        entropy_scale = gaussian * d.action_dim / (log_prob + 1e-8)
+        info = {
+            "mean": torch.tanh(mean),
+            "log_std": log_std,
+            "entropy": -log_prob,
+            "scaled_entropy": -log_prob * entropy_scale,
+        }
+        return action, info
+
+    def Q(
+        self,
+        z: Tensor,
+        a: Tensor,
+        heads: Sequence[int] | None = None,
+        target: bool = False,
+        detach: bool = False,
+        params: Params = None,
+    ) -> Tensor:
+        """Two-hot logits of the chosen Q-heads (all when ``heads`` is None), stacked on dim 0.
+
+        ``target`` uses the EMA heads; ``detach`` uses the live weights without letting gradients
+        into them (for the policy update).
+        """
+        za = torch.cat([z, a], -1)
+        if target:
+            return self.target_Qs(za, heads)
+        if detach:
+            return self.Qs(za, heads, {k: v.detach() for k, v in self.Qs.named_parameters()})
+        return self.Qs(za, heads, params)
+
+    def Q_value(self, z: Tensor, a: Tensor, heads: Sequence[int], reduce: str, **kwargs: bool) -> Tensor:
+        """Scalar values of two heads combined by ``reduce`` ('min' or 'avg')."""
+        values = self.two_hot.decode(self.Q(z, a, heads, **kwargs))
+        if reduce == "min":
+            return values.min(0).values
+        if reduce == "avg":
+            return values.mean(0)
+        raise ValueError(f"reduce must be 'min' or 'avg', got {reduce!r}")
