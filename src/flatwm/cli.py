@@ -1,12 +1,21 @@
-"""The ``flatwm`` command line. Subcommands arrive with the agents, sweeps and reports."""
+"""The ``flatwm`` command line.
+
+flatwm train agent=tdmpc2 task=dmc/dog-run steps=... sam.rho=2.5e-5
+flatwm eval checkpoint=runs/.../checkpoint.pt [eval_episodes=10]
+flatwm describe agent=tdmpc2 task=dmc/dog-run model_size=5
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
 import platform
+import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 import flatwm
+from flatwm.config import ConfigError, build, help_lines, parse_overrides
 
 
 def _version_text() -> str:
@@ -15,21 +24,122 @@ def _version_text() -> str:
     return f"flatwm {flatwm.__version__} (torch {torch.__version__}, python {platform.python_version()})"
 
 
+def _config(overrides: Sequence[str]):  # noqa: ANN202 - an agent's config dataclass
+    from flatwm.agents import agent_module
+
+    values = parse_overrides(overrides)
+    agent = str(values.get("agent", "tdmpc2"))
+    return build(agent_module(agent).Config, values)
+
+
+def _agent_help(overrides: Sequence[str]) -> str:
+    from flatwm.agents import agent_module
+
+    agent = str(parse_overrides([o for o in overrides if o.startswith("agent=")]).get("agent", "tdmpc2"))
+    return f"keys for agent={agent} (key=value):\n" + "\n".join(help_lines(agent_module(agent).Config))
+
+
+def cmd_train(overrides: Sequence[str]) -> int:
+    from flatwm.train.run import train
+
+    run_dir = train(_config(overrides))
+    print(f"run finished: {run_dir}")
+    return 0
+
+
+def cmd_eval(overrides: Sequence[str]) -> int:
+    import torch
+
+    from flatwm.agents import agent_module
+    from flatwm.config import from_dict
+    from flatwm.envs import make
+    from flatwm.train import checkpoint
+    from flatwm.train.loop import evaluate
+    from flatwm.train.run import resolve_device
+    from flatwm.train.seeding import set_seed
+
+    values = parse_overrides(overrides)
+    if "checkpoint" not in values:
+        raise ConfigError("flatwm eval needs checkpoint=PATH (a run's checkpoint.pt or its directory)")
+    path = Path(str(values.pop("checkpoint")))
+    path = path / checkpoint.CHECKPOINT if path.is_dir() else path
+    state = checkpoint.load(path)
+    saved = dict(state["config"])
+    module = agent_module(saved["agent"])
+    allowed = {"eval_episodes", "seed", "device", "threads"}
+    bad = set(values) - allowed
+    if bad:
+        raise ConfigError(f"flatwm eval accepts {sorted(allowed)} besides checkpoint=, got {sorted(bad)}")
+    saved.update(values)
+    cfg = from_dict(module.Config, saved)
+    device = resolve_device(cfg.device)
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    set_seed(cfg.seed)
+    env = make(cfg.task, cfg.seed)
+    agent = module.make_agent(cfg, env, device)
+    agent.load_state_dict(state["agent"])
+    summary, values_rows = evaluate(agent, env, cfg.eval_episodes, agent.discount)
+    env.close()
+    print(
+        json.dumps(
+            {"checkpoint": str(path), "step": state["loop"]["step"], **summary, "value_error": values_rows}, indent=2
+        )
+    )
+    return 0
+
+
+def cmd_describe(overrides: Sequence[str]) -> int:
+    from flatwm.agents import agent_module
+    from flatwm.envs import make
+
+    cfg = _config(overrides)
+    env = make(cfg.task, cfg.seed)
+    try:
+        print(json.dumps(agent_module(cfg.agent).describe(cfg, env), indent=2))
+    finally:
+        env.close()
+    return 0
+
+
+COMMANDS = {
+    "train": (cmd_train, "train an agent: flatwm train agent=tdmpc2 task=dmc/dog-run [key=value ...]"),
+    "eval": (cmd_eval, "evaluate a checkpoint: flatwm eval checkpoint=PATH [eval_episodes=N seed=S]"),
+    "describe": (cmd_describe, "print shapes and parameter counts: flatwm describe agent=tdmpc2 task=dmc/dog-run"),
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="flatwm",
         description=(
             "Sharpness-aware world-model training for model-based RL: SAM on the dynamics loss "
-            "of TD-MPC2 and TWISTER, with Hessian and sharpness diagnostics."
+            "of TD-MPC2, with Hessian and sharpness diagnostics."
         ),
         epilog="Library use: `from flatwm.optim import SAM, sam_objective`; see the README's quick start.",
     )
     parser.add_argument("--version", action="version", version=_version_text())
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (_, text) in COMMANDS.items():
+        p = sub.add_parser(name, help=text, description=text, add_help=False)
+        p.add_argument("-h", "--help", action="store_true", help="show the keys this command takes")
+        p.add_argument("overrides", nargs="*", metavar="key=value")
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    parser.parse_args(argv)
-    parser.print_help()
-    return 0
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    if args.help:
+        print(COMMANDS[args.command][1])
+        if args.command in ("train", "describe"):
+            print(_agent_help(args.overrides))
+        return 0
+    try:
+        return COMMANDS[args.command][0](args.overrides)
+    except (ConfigError, ValueError, KeyError, FileNotFoundError, FileExistsError, ImportError) as err:
+        print(f"flatwm {args.command}: error: {err}", file=sys.stderr)
+        return 2

@@ -28,7 +28,9 @@ def option(default: Any, help: str, **kwargs: Any) -> Any:
     if isinstance(default, (list, dict)):
         return dataclasses.field(default_factory=lambda: default, metadata={"help": help}, **kwargs)
     if dataclasses.is_dataclass(default):
-        return dataclasses.field(default_factory=lambda: dataclasses.replace(default), metadata={"help": help}, **kwargs)
+        return dataclasses.field(
+            default_factory=lambda: dataclasses.replace(default), metadata={"help": help}, **kwargs
+        )
     return dataclasses.field(default=default, metadata={"help": help}, **kwargs)
 
 
@@ -116,7 +118,9 @@ def help_lines(cls: type, prefix: str = "") -> list[str]:
             lines += help_lines(kind, prefix + name + ".")
             continue
         kind_name = getattr(kind, "__name__", str(kind))
-        lines.append(f"  {prefix + name} ({kind_name}, default {getattr(instance, name)!r}): {f.metadata.get('help', '')}")
+        lines.append(
+            f"  {prefix + name} ({kind_name}, default {getattr(instance, name)!r}): {f.metadata.get('help', '')}"
+        )
     return lines
 
 
@@ -141,7 +145,9 @@ class RunConfig:
     eval_episodes: int = option(10, "episodes per evaluation")
     exp_name: str = option("default", "experiment name, part of the default run directory")
     run_dir: str = option("", "where the run writes everything; default runs/<agent>/<task>/<seed>/<exp_name>")
-    checkpoint_freq: int = option(100_000, "checkpoint every this many steps (at episode boundaries); 0: only at the end")
+    checkpoint_freq: int = option(
+        100_000, "checkpoint every this many steps (at episode boundaries); 0: only at the end"
+    )
     save_buffer: bool = option(True, "include the replay buffer in checkpoints (needed for an exact resume)")
     resume: bool = option(False, "continue the run in run_dir from its last checkpoint")
     device: str = option("auto", "auto (cuda when available), cpu, cuda or cuda:N")

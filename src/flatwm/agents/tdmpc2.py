@@ -10,6 +10,8 @@ its ``target`` names: by default the dynamics weights and the consistency loss.
 
 from __future__ import annotations
 
+import dataclasses
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -38,7 +40,7 @@ DIM_KEYS = ("enc_dim", "mlp_dim", "latent_dim", "num_enc_layers", "num_q")
 
 def paper_rho(task: str) -> float:
     suite, _, name = task.partition("/")
-    if suite == "humanoidbench" and name.endswith(("sit_simple", "sit_hard", "sit-simple", "sit-hard")):
+    if suite == "humanoidbench" and re.search(r"sit[_-](simple|hard)", name):
         return PAPER_RHO["humanoidbench-sit"]
     return PAPER_RHO.get(suite, PAPER_RHO["dmc"])
 
@@ -134,8 +136,16 @@ class RunningScale:
 
 
 class TDMPC2Agent:
-    def __init__(self, cfg: TDMPC2Config, obs_dim: int, action_dim: int, episode_length: int, episodic: bool, device: torch.device) -> None:
-        self.cfg, self.device = cfg, device
+    def __init__(
+        self,
+        cfg: TDMPC2Config,
+        obs_dim: int,
+        action_dim: int,
+        episode_length: int,
+        episodic: bool,
+        device: torch.device,
+    ) -> None:
+        self.cfg, self.device, self.episodic = cfg, device, episodic
         self.dims = WorldModelDims(
             obs_dim=obs_dim,
             action_dim=action_dim,
@@ -185,7 +195,9 @@ class TDMPC2Agent:
     def act(self, obs: Tensor, t0: bool, eval_mode: bool) -> Tensor:
         z = self.model.encode(obs.to(self.device, torch.float32).unsqueeze(0))
         if self.cfg.mpc:
-            action, self._prev_mean = plan(self.model, z, None if t0 else self._prev_mean, self.mppi, self.discount, eval_mode)
+            action, self._prev_mean = plan(
+                self.model, z, None if t0 else self._prev_mean, self.mppi, self.discount, eval_mode
+            )
             return action.cpu()
         action, info = self.model.pi(z)
         return (info["mean"] if eval_mode else action)[0].cpu()
@@ -223,7 +235,9 @@ class TDMPC2Agent:
         q = m.Q_value(next_z, action, two_heads(self.cfg.num_q), "min", target=True)
         return next_z, batch["reward"] + self.discount * (1 - batch["terminated"]) * q
 
-    def _consistency(self, z0: Tensor, batch: dict[str, Tensor], next_z: Tensor, dyn: dict[str, Tensor] | None) -> tuple[Tensor, Tensor]:
+    def _consistency(
+        self, z0: Tensor, batch: dict[str, Tensor], next_z: Tensor, dyn: dict[str, Tensor] | None
+    ) -> tuple[Tensor, Tensor]:
         zs, z, loss = [z0], z0, z0.new_zeros(())
         for t, w in enumerate(self._weights(batch["action"].shape[0])):
             z = self.model.next(z, batch["action"][t], dyn)
@@ -262,7 +276,12 @@ class TDMPC2Agent:
 
     def _scales(self, terms: Mapping[str, Tensor]) -> dict[str, float]:
         c = self.cfg
-        all_scales = {"consistency": c.consistency_coef, "reward": c.reward_coef, "value": c.value_coef, "termination": c.termination_coef}
+        all_scales = {
+            "consistency": c.consistency_coef,
+            "reward": c.reward_coef,
+            "value": c.value_coef,
+            "termination": c.termination_coef,
+        }
         return {k: all_scales[k] for k in terms}
 
     def _reevaluate_terms(self, batch: dict[str, Tensor], cache: dict[str, Any]):  # noqa: ANN202
@@ -284,35 +303,41 @@ class TDMPC2Agent:
 
         return again
 
+    def world_model_objective(
+        self, batch: dict[str, Tensor]
+    ) -> tuple[Tensor, dict[str, Tensor], dict[str, Any], dict[str, float]]:
+        """The scalar whose gradient trains the world model in this update (SAM included), the
+        loss terms at ``w``, the first pass's intermediates, and SAM's statistics."""
+        sam = self.cfg.sam
+        components, target_terms = SAM_TARGETS[sam.target]
+        start_rng = torch_rng_snapshot(self.device)
+        terms, cache = self._model_losses(batch, None)
+        scales = self._scales(terms)
+        if sam.target == "policy":  # SAM acts in the policy step instead
+            return sum(scales[k] * v for k, v in terms.items()), terms, cache, {}
+
+        def recompute_all(flat: dict[str, Tensor]) -> dict[str, Tensor]:
+            with replayed(start_rng):  # the same draws as the first pass: targets' noise, dropout
+                return self._model_losses(batch, flat)[0]
+
+        total, stats = sam_loss(
+            sam,
+            self.updates,
+            terms,
+            scales,
+            target_terms,
+            self._params(components),
+            self._reevaluate_terms(batch, cache),
+            recompute_all,
+        )
+        return total, terms, cache, stats
+
     def update(self, batch: dict[str, Tensor]) -> dict[str, float]:
         """One TD-MPC2 update on a replay batch (time-major, see EpisodeBuffer.sample)."""
         cfg, m = self.cfg, self.model
         batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
-        sam = cfg.sam
-        components, target_terms = SAM_TARGETS[sam.target]
         m.train()
-        start_rng = torch_rng_snapshot(self.device)
-        terms, cache = self._model_losses(batch, None)
-        scales = self._scales(terms)
-        sam_stats: dict[str, float] = {}
-        if sam.target == "policy":
-            total = sum(scales[k] * v for k, v in terms.items())
-        else:
-
-            def recompute_all(flat: dict[str, Tensor]) -> dict[str, Tensor]:
-                with replayed(start_rng):
-                    return self._model_losses(batch, flat)[0]
-
-            total, sam_stats = sam_loss(
-                sam,
-                self.updates,
-                terms,
-                scales,
-                target_terms,
-                self._params(components),
-                self._reevaluate_terms(batch, cache),
-                recompute_all,
-            )
+        total, terms, cache, sam_stats = self.world_model_objective(batch)
         self.optim.zero_grad(set_to_none=True)
         total.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(m.parameters(), cfg.grad_clip_norm)
@@ -326,7 +351,9 @@ class TDMPC2Agent:
         info.update(total_loss=float(total.detach()), grad_norm=float(grad_norm), **pi_info, **sam_stats)
         return info
 
-    def _policy_loss(self, zs: Tensor, eps: Tensor, heads: list[int], pi: dict[str, Tensor] | None, update_scale: bool) -> tuple[Tensor, dict[str, Tensor]]:
+    def _policy_loss(
+        self, zs: Tensor, eps: Tensor, heads: list[int], pi: dict[str, Tensor] | None, update_scale: bool
+    ) -> tuple[Tensor, dict[str, Tensor]]:
         action, info = self.model.pi(zs, eps, pi)
         qs = self.model.Q_value(zs, action, heads, "avg", detach=True)
         if update_scale:
@@ -350,7 +377,16 @@ class TDMPC2Agent:
                 with replayed(rng):  # the same Q dropout masks
                     return {"policy": self._policy_loss(zs, eps, heads, self._split(flat)["pi"], update_scale=False)[0]}
 
-            total, stats = sam_loss(cfg.sam, self.updates, {"policy": loss}, {"policy": 1.0}, ("policy",), self._params(("pi",)), again, again)
+            total, stats = sam_loss(
+                cfg.sam,
+                self.updates,
+                {"policy": loss},
+                {"policy": 1.0},
+                ("policy",),
+                self._params(("pi",)),
+                again,
+                again,
+            )
         self.pi_optim.zero_grad(set_to_none=True)
         total.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.pi_head.parameters(), cfg.grad_clip_norm)
@@ -382,3 +418,35 @@ class TDMPC2Agent:
         self.scale.value = state["scale"].to(self.device)
         self._prev_mean = None if state["prev_mean"] is None else state["prev_mean"].to(self.device)
         self.updates = int(state["updates"])
+
+
+# ---- the agent registry's interface ---------------------------------------------------------
+
+Config = TDMPC2Config
+
+
+def _episodic(cfg: TDMPC2Config, env_episodic: bool) -> bool:
+    return env_episodic if str(cfg.episodic).lower() == "auto" else str(cfg.episodic).lower() == "true"
+
+
+def make_agent(cfg: TDMPC2Config, env: Any, device: torch.device) -> TDMPC2Agent:
+    return TDMPC2Agent(cfg, env.obs_dim, env.action_dim, env.max_episode_steps, _episodic(cfg, env.episodic), device)
+
+
+def describe(cfg: TDMPC2Config, env: Any, agent: TDMPC2Agent | None = None) -> dict[str, Any]:
+    """Shapes, derived settings and learnable-parameter counts per component (no targets)."""
+    agent = agent or make_agent(cfg, env, torch.device("cpu"))
+    counts = agent.model.parameter_counts()
+    return {
+        "agent": "tdmpc2",
+        "task": cfg.task,
+        "model_size": cfg.model_size,
+        "obs_dim": env.obs_dim,
+        "action_dim": env.action_dim,
+        "episode_length": env.max_episode_steps,
+        "episodic": agent.episodic,
+        "discount": agent.discount,
+        "mppi_iterations": agent.mppi.iterations,
+        "sam": dataclasses.asdict(cfg.sam),
+        "parameters": counts,
+    }

@@ -51,7 +51,9 @@ class DMControlEnv:
         self._t = 0
 
     def _obs(self, observation: dict[str, np.ndarray]) -> Tensor:
-        return torch.from_numpy(np.concatenate([np.asarray(v).reshape(-1) for v in observation.values()]).astype(np.float32))
+        return torch.from_numpy(
+            np.concatenate([np.asarray(v).reshape(-1) for v in observation.values()]).astype(np.float32)
+        )
 
     def reset(self) -> Tensor:
         self._t = 0

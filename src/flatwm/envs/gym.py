@@ -24,7 +24,9 @@ class GymEnv:
         space = self._env.action_space
         if not isinstance(space, gymnasium.spaces.Box):
             self._env.close()
-            raise ValueError(f"gym/{env_id} has a {type(space).__name__} action space; flatwm's continuous agents need a Box")
+            raise ValueError(
+                f"gym/{env_id} has a {type(space).__name__} action space; flatwm's continuous agents need a Box"
+            )
         self.name = f"gym/{env_id}"
         self._low, self._high = space.low.astype(np.float64), space.high.astype(np.float64)
         if not (np.all(np.isfinite(self._low)) and np.all(np.isfinite(self._high))):

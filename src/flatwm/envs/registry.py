@@ -57,5 +57,7 @@ def make(task: str, seed: int) -> Env:
     if known and name not in known:
         near = difflib.get_close_matches(name, known, n=3, cutoff=0.4)
         hint = f"; did you mean {', '.join(f'{suite}/{n}' for n in near)}?" if near else ""
-        raise ValueError(f"unknown task {task!r}{hint} ({len(known)} {suite} tasks; see flatwm.envs.task_names({suite!r}))")
+        raise ValueError(
+            f"unknown task {task!r}{hint} ({len(known)} {suite} tasks; see flatwm.envs.task_names({suite!r}))"
+        )
     return module.make(name, seed)

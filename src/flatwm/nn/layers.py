@@ -42,7 +42,9 @@ class NormedLinear(nn.Linear):
         return self.act(self.ln(x))
 
 
-def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, act: nn.Module | None = None, dropout: float = 0.0) -> nn.Sequential:
+def mlp(
+    in_dim: int, hidden: Sequence[int], out_dim: int, act: nn.Module | None = None, dropout: float = 0.0
+) -> nn.Sequential:
     """Normalised hidden blocks (dropout on the first only); the output block is normalised and
     activated with ``act`` when given, a plain Linear otherwise."""
     dims = [in_dim, *hidden, out_dim]

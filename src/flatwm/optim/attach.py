@@ -20,14 +20,16 @@ from dataclasses import dataclass
 from torch import Tensor
 
 from flatwm.config import ConfigError, choose, option
-from flatwm.optim.sam import weighted_sum, perturbation_stats, perturbed, sam_objective, term_perturbation
+from flatwm.optim.sam import perturbation_stats, perturbed, sam_objective, term_perturbation, weighted_sum
 
 MODES = ("term", "full")
 
 
 @dataclass
 class SAMConfig:
-    rho: float = option(0.0, "SAM radius on the target parameters; 0 turns SAM off; -1: the agent's default for the suite")
+    rho: float = option(
+        0.0, "SAM radius on the target parameters; 0 turns SAM off; -1: the agent's default for the suite"
+    )
     target: str = option("dynamics", "what SAM perturbs and which loss it sharpens (agent-specific choices)")
     mode: str = option("term", "term: re-evaluate only the target loss at w+e; full: recompute the whole loss there")
     adaptive: bool = option(False, "ASAM: scale the perturbation elementwise by |w| + eta")
@@ -36,7 +38,9 @@ class SAMConfig:
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rho) and (self.rho >= 0 or self.rho == -1)):
-            raise ConfigError(f"sam.rho must be a finite number >= 0 (0 = off) or -1 (the suite's default), got {self.rho!r}")
+            raise ConfigError(
+                f"sam.rho must be a finite number >= 0 (0 = off) or -1 (the suite's default), got {self.rho!r}"
+            )
         if not (math.isfinite(self.eta) and self.eta >= 0):
             raise ConfigError(f"sam.eta must be a finite number >= 0, got {self.eta!r}")
         if self.every < 1:
@@ -73,7 +77,14 @@ def sam_loss(
         return weighted_sum(losses, weight), {}
     if cfg.mode == "term":
         return sam_objective(
-            losses, list(target_terms), params, reevaluate_terms, cfg.rho, scales=weight, adaptive=cfg.adaptive, eta=cfg.eta
+            losses,
+            list(target_terms),
+            params,
+            reevaluate_terms,
+            cfg.rho,
+            scales=weight,
+            adaptive=cfg.adaptive,
+            eta=cfg.eta,
         )
     if reevaluate_all is None:
         raise ValueError("sam.mode='full' needs reevaluate_all, which recomputes every loss term")

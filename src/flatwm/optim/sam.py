@@ -298,7 +298,11 @@ def perturbation_stats(
 ) -> dict[str, float]:
     """What to log about one SAM step: ``||e||``, each target term at ``w + e``, and the rise."""
     with torch.no_grad():
-        stats = {"sam/perturbation_norm": float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(v) for v in e.values()])))}
+        stats = {
+            "sam/perturbation_norm": float(
+                torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(v) for v in e.values()]))
+            )
+        }
         rise = 0.0
         for k in before:
             stats[f"sam/{k}_perturbed"] = float(after[k].detach())

@@ -1,0 +1,112 @@
+"""Run logs: CSV files that a report can read anywhere, plus TensorBoard and W&B when present."""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+
+class CSVLog:
+    """Rows appended to one CSV file; a row with new columns rewrites the header to the union."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.columns: list[str] = []
+        if path.exists() and path.stat().st_size:
+            with path.open(newline="") as f:
+                self.columns = next(csv.reader(f), [])
+
+    def rows(self) -> list[dict[str, str]]:
+        if not self.path.exists():
+            return []
+        with self.path.open(newline="") as f:
+            return list(csv.DictReader(f))
+
+    def __len__(self) -> int:
+        return len(self.rows())
+
+    def write(self, row: Mapping[str, Any]) -> None:
+        new = [k for k in row if k not in self.columns]
+        if new or not self.path.exists():
+            old = self.rows()
+            self.columns += new
+            with self.path.open("w", newline="") as f:
+                writer = csv.DictWriter(f, self.columns, restval="")
+                writer.writeheader()
+                writer.writerows(old)
+        with self.path.open("a", newline="") as f:
+            csv.DictWriter(f, self.columns, restval="").writerow({k: _plain(v) for k, v in row.items()})
+
+    def truncate(self, n: int) -> None:
+        """Keep the first ``n`` rows (a resumed run drops what came after its checkpoint)."""
+        rows = self.rows()[:n]
+        if not self.columns:
+            return
+        with self.path.open("w", newline="") as f:
+            writer = csv.DictWriter(f, self.columns, restval="")
+            writer.writeheader()
+            writer.writerows(rows)
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, float) and math.isfinite(v):
+        return repr(v)
+    return v
+
+
+class RunLogger:
+    """``eval.csv``, ``train.csv`` and ``value_error.csv`` in the run directory; TensorBoard
+    events when ``tensorboard`` is installed; W&B when enabled."""
+
+    FILES = ("eval", "train", "value_error")
+
+    def __init__(self, run_dir: Path, wandb_config: Mapping[str, Any] | None = None, resume: bool = False) -> None:
+        self.csv = {name: CSVLog(run_dir / f"{name}.csv") for name in self.FILES}
+        self._tb = None
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._tb = SummaryWriter(str(run_dir / "tensorboard"))
+        except ImportError:  # tensorboard is optional
+            pass
+        self._wandb = None
+        if wandb_config is not None:
+            try:
+                import wandb
+            except ImportError as err:
+                raise ImportError("enable_wandb=true needs the wandb package: pip install wandb") from err
+            self._wandb = wandb.init(
+                project=wandb_config["project"],
+                entity=wandb_config.get("entity") or None,
+                name=wandb_config.get("name"),
+                config=dict(wandb_config.get("config", {})),
+                dir=str(run_dir),
+                resume="allow" if resume else None,
+                id=wandb_config.get("id"),
+            )
+
+    def counts(self) -> dict[str, int]:
+        return {name: len(log) for name, log in self.csv.items()}
+
+    def truncate(self, counts: Mapping[str, int]) -> None:
+        for name, n in counts.items():
+            self.csv[name].truncate(n)
+
+    def log(self, category: str, row: Mapping[str, Any]) -> None:
+        self.csv[category].write(row)
+        step = int(row.get("step", 0))
+        scalars = {k: v for k, v in row.items() if isinstance(v, (int, float)) and k != "step"}
+        if self._tb is not None:
+            for k, v in scalars.items():
+                self._tb.add_scalar(f"{category}/{k}", v, step)
+        if self._wandb is not None:
+            self._wandb.log({f"{category}/{k}": v for k, v in scalars.items()}, step=step)
+
+    def close(self) -> None:
+        if self._tb is not None:
+            self._tb.close()
+        if self._wandb is not None:
+            self._wandb.finish()

@@ -1,0 +1,307 @@
+"""The online training loop (TD-MPC2's schedule) for any agent with act / update / value_estimate.
+
+Per step: at an episode boundary, evaluate if due, file the finished episode into the replay
+buffer and checkpoint if due; act (random during seeding); step the environment; update (the
+whole seed set once at the end of seeding, then once per step). A checkpoint is taken at the
+top of an episode boundary and holds everything needed to continue bit for bit: agent, replay,
+the finished episode not yet filed, counters, and every random generator (global, the loop's,
+the environment's). A resumed run truncates its CSV logs to what they held at the checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from flatwm import __version__
+from flatwm.buffers import EpisodeBuffer
+from flatwm.config import RunConfig, to_dict
+from flatwm.envs import Env
+from flatwm.train import checkpoint
+from flatwm.train.logging import RunLogger
+from flatwm.train.seeding import global_rng_state, set_global_rng_state
+
+
+class Agent(Protocol):
+    updates: int
+    discount: float
+    episodic: bool
+
+    def act(self, obs: Tensor, t0: bool, eval_mode: bool) -> Tensor: ...
+
+    def update(self, batch: dict[str, Tensor]) -> dict[str, float]: ...
+
+    def value_estimate(self, obs: Tensor) -> float: ...
+
+    def state_dict(self) -> dict[str, Any]: ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+
+@dataclass
+class LoopState:
+    step: int = 0
+    episode: int = 0
+    eval_next: bool = False
+    next_checkpoint: int = 0
+    elapsed: float = 0.0
+    entries: list[dict[str, Tensor]] = field(default_factory=list)  # the episode in progress
+    last_info: dict[str, float] = field(default_factory=dict)
+    train_metrics: dict[str, float] = field(default_factory=dict)
+    complete: bool = False
+
+
+def seed_steps(cfg: Any, episode_length: int) -> int:
+    return cfg.seed_steps if cfg.seed_steps >= 0 else max(1000, 5 * episode_length)
+
+
+def package_versions() -> dict[str, str]:
+    names = ["flatwm", "torch", "numpy", "omegaconf", "dm-control", "mujoco", "gymnasium", "ale-py", "ray"]
+    out = {}
+    for name in names:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            continue
+    return out
+
+
+def git_revision() -> str:
+    try:
+        root = Path(__file__).resolve().parents[3]
+        return subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
+def write_run_files(run_dir: Path, cfg: RunConfig, device: torch.device, extra: dict[str, Any]) -> None:
+    """The self-description of a run: resolved config, versions, git revision, device."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
+    meta = {
+        "flatwm": __version__,
+        "packages": package_versions(),
+        "git_revision": git_revision(),
+        "device": str(device),
+        "device_name": torch.cuda.get_device_name(device)
+        if device.type == "cuda"
+        else platform.processor() or platform.machine(),
+        "python": platform.python_version(),
+        "command": sys.argv,
+        **extra,
+    }
+    (run_dir / "meta.json").write_text(json.dumps(meta, indent=2, default=str) + "\n")
+
+
+def _stack(entries: list[dict[str, Tensor]]) -> dict[str, Tensor]:
+    return {k: torch.stack([e[k] for e in entries]) for k in entries[0]}
+
+
+def _entry(obs: Tensor, action: Tensor, reward: float, terminated: float) -> dict[str, Tensor]:
+    return {
+        "obs": obs.float(),
+        "action": action.float(),
+        "reward": torch.tensor(reward, dtype=torch.float32),
+        "terminated": torch.tensor(terminated, dtype=torch.float32),
+    }
+
+
+def evaluate(agent: Agent, env: Env, episodes: int, discount: float) -> tuple[dict[str, float], list[dict[str, float]]]:
+    """Greedy episodes; also each episode's V-hat(s0) against its discounted return."""
+    returns, successes, lengths, values = [], [], [], []
+    for i in range(episodes):
+        obs, done, ret, mc, scale, t = env.reset(), False, 0.0, 0.0, 1.0, 0
+        v_hat = agent.value_estimate(obs)
+        info: dict[str, float] = {}
+        while not done:
+            obs, reward, done, info = env.step(agent.act(obs, t0=t == 0, eval_mode=True))
+            ret += reward
+            mc += scale * reward
+            scale *= discount
+            t += 1
+        returns.append(ret)
+        successes.append(info.get("success", 0.0))
+        lengths.append(t)
+        values.append({"episode": i, "v_hat": v_hat, "v_mc": mc, "abs_error": abs(v_hat - mc)})
+    summary = {
+        "episode_reward": float(np.mean(returns)),
+        "episode_reward_std": float(np.std(returns)),
+        "episode_success": float(np.mean(successes)),
+        "episode_length": float(np.mean(lengths)),
+        "value_abs_error": float(np.mean([v["abs_error"] for v in values])),
+    }
+    return summary, values
+
+
+class Trainer:
+    def __init__(self, cfg: Any, env: Env, agent: Agent, run_dir: Path, device: torch.device) -> None:
+        self.cfg, self.env, self.agent, self.run_dir, self.device = cfg, env, agent, run_dir, device
+        self.episode_length = env.max_episode_steps
+        self.seed_steps = seed_steps(cfg, self.episode_length)
+        self.buffer = EpisodeBuffer(min(cfg.buffer_size, cfg.steps + self.episode_length), cfg.horizon, cfg.batch_size)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.state = LoopState(next_checkpoint=cfg.checkpoint_freq)
+        wandb = None
+        if cfg.enable_wandb:
+            wandb = {
+                "project": cfg.wandb_project,
+                "entity": cfg.wandb_entity,
+                "name": run_dir.name,
+                "config": to_dict(cfg),
+                "id": f"{run_dir.name}-{cfg.seed}",
+            }
+        self.logger = RunLogger(run_dir, wandb, resume=cfg.resume)
+        self._started = time.perf_counter()
+
+    # ---- checkpoints ----------------------------------------------------------------------
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.run_dir / checkpoint.CHECKPOINT
+
+    def save(self) -> None:
+        s = self.state
+        s.elapsed = self._elapsed()
+        checkpoint.save(
+            self.checkpoint_path,
+            {
+                "flatwm": __version__,
+                "config": to_dict(self.cfg),
+                "agent": self.agent.state_dict(),
+                "buffer": self.buffer.state_dict() if self.cfg.save_buffer else None,
+                "loop": dataclasses.asdict(s),
+                "rng": {
+                    "global": global_rng_state(),
+                    "loop": self.rng.bit_generator.state,
+                    "env": self.env.rng_state(),
+                },
+                "logs": self.logger.counts(),
+            },
+        )
+
+    def restore(self) -> None:
+        state = checkpoint.load(self.checkpoint_path)
+        saved, ours = state["config"], to_dict(self.cfg)
+        free = ("resume", "progress", "device", "threads", "enable_wandb")
+        changed = {k: (saved.get(k), v) for k, v in ours.items() if k not in free and saved.get(k) != v}
+        if changed:
+            raise ValueError(f"resume=true with a config that differs from the checkpoint's: {changed} (saved, given)")
+        self.agent.load_state_dict(state["agent"])
+        if state["buffer"] is not None:
+            self.buffer.load_state_dict(state["buffer"])
+        elif not state["loop"]["complete"]:
+            raise ValueError(
+                f"{self.checkpoint_path} holds no replay buffer (save_buffer=false): it cannot be resumed exactly"
+            )
+        self.state = LoopState(**state["loop"])
+        set_global_rng_state(state["rng"]["global"])
+        self.rng.bit_generator.state = state["rng"]["loop"]
+        self.env.set_rng_state(state["rng"]["env"])
+        self.logger.truncate(state["logs"])
+
+    def _elapsed(self) -> float:
+        return self.state.elapsed + time.perf_counter() - self._started
+
+    # ---- the loop -------------------------------------------------------------------------
+
+    def _common(self) -> dict[str, float]:
+        elapsed = self._elapsed()
+        return {
+            "step": self.state.step,
+            "episode": self.state.episode,
+            "elapsed_time": elapsed,
+            "steps_per_second": self.state.step / max(elapsed, 1e-9),
+        }
+
+    def _random_action(self) -> Tensor:
+        return torch.from_numpy(self.rng.uniform(-1.0, 1.0, self.env.action_dim).astype(np.float32))
+
+    def train(self) -> LoopState:
+        cfg, s, env = self.cfg, self.state, self.env
+        if s.complete:
+            return s
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=cfg.steps, initial=min(s.step, cfg.steps), disable=not cfg.progress, unit="step", dynamic_ncols=True
+        )
+        obs: Tensor | None = None
+        done = True
+        last_return = math.nan
+        try:
+            while s.step <= cfg.steps:
+                if done and cfg.checkpoint_freq > 0 and 0 < s.next_checkpoint <= s.step:
+                    while s.next_checkpoint <= s.step:
+                        s.next_checkpoint += cfg.checkpoint_freq
+                    self.save()
+                if s.step % cfg.eval_freq == 0:
+                    s.eval_next = True
+                if done:
+                    if s.eval_next:
+                        summary, values = evaluate(self.agent, env, cfg.eval_episodes, self.agent.discount)
+                        common = self._common()
+                        self.logger.log("eval", {**common, **summary, "seed": cfg.seed})
+                        for row in values:
+                            self.logger.log("value_error", {"step": s.step, **row})
+                        s.eval_next = False
+                        bar.write(
+                            f"eval  step {s.step:>8d}  return {summary['episode_reward']:9.2f}  |V - V-hat| {summary['value_abs_error']:8.2f}"
+                        )
+                    if s.step > 0:
+                        if s.last_info.get("terminated", 0.0) and not self.agent.episodic:
+                            raise ValueError(
+                                "the environment terminated an episode but the agent has no termination head; set episodic=true"
+                            )
+                        episode = _stack(s.entries)
+                        last_return = float(episode["reward"][1:].sum())
+                        self.logger.log(
+                            "train",
+                            {
+                                **self._common(),
+                                "episode_reward": last_return,
+                                "episode_length": len(s.entries) - 1,
+                                "episode_success": s.last_info.get("success", 0.0),
+                                **s.train_metrics,
+                            },
+                        )
+                        self.buffer.add(episode)
+                        s.episode += 1
+                    obs = env.reset()
+                    s.entries = [_entry(obs, torch.full((env.action_dim,), math.nan), math.nan, math.nan)]
+                else:
+                    assert obs is not None
+                if s.step > self.seed_steps:
+                    action = self.agent.act(obs, t0=len(s.entries) == 1, eval_mode=False)
+                else:
+                    action = self._random_action()
+                obs, reward, done, s.last_info = env.step(action)
+                s.entries.append(_entry(obs, action, reward, s.last_info.get("terminated", 0.0)))
+                if s.step >= self.seed_steps:
+                    for _ in range(self.seed_steps if s.step == self.seed_steps else 1):
+                        s.train_metrics = self.agent.update(self.buffer.sample(self.rng))
+                s.step += 1
+                if s.step <= cfg.steps:
+                    bar.update(1)
+                    if done:
+                        bar.set_postfix(ret=f"{last_return:.1f}", refresh=False)
+            s.complete = True
+            self.save()
+        finally:
+            bar.close()
+            self.logger.close()
+        return s

@@ -1,0 +1,163 @@
+"""TD-MPC2's pieces: parameter counts, two-hot regression, SimNorm, the planner, replay, configs."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from flatwm.agents.tdmpc2 import TDMPC2Config, discount_for, paper_rho
+from flatwm.buffers import EpisodeBuffer
+from flatwm.config import ConfigError, build
+from flatwm.nn import SimNorm, TwoHot, symexp, symlog
+from flatwm.planners.mppi import MPPIConfig, plan
+from flatwm.world_models.tdmpc2 import MODEL_SIZES, TDMPC2WorldModel, WorldModelDims
+
+# Learnable parameters of the official implementation (target Q-heads not counted).
+OFFICIAL = {
+    (1, 5, 1): 1_198_257,
+    (1, 223, 38): 1_339_387,
+    (5, 5, 1): 4_932_704,
+    (5, 223, 38): 5_159_082,
+}
+
+
+@pytest.mark.parametrize("size,obs,act", list(OFFICIAL))
+def test_parameter_counts_equal_the_official_ones(size: int, obs: int, act: int) -> None:
+    model = TDMPC2WorldModel(WorldModelDims(obs, act, **MODEL_SIZES[size]))
+    counts = model.parameter_counts()
+    assert counts["total"] == OFFICIAL[(size, obs, act)]
+    assert counts["total"] == sum(v for k, v in counts.items() if k != "total")
+    assert all(not p.requires_grad for p in model.target_Qs.parameters())
+
+
+def test_episodic_model_adds_a_termination_head() -> None:
+    base = TDMPC2WorldModel(WorldModelDims(5, 1, **MODEL_SIZES[1]))
+    episodic = TDMPC2WorldModel(WorldModelDims(5, 1, **MODEL_SIZES[1], episodic=True))
+    mlp_dim, latent = MODEL_SIZES[1]["mlp_dim"], MODEL_SIZES[1]["latent_dim"]
+    head = (latent * mlp_dim + 3 * mlp_dim) + (mlp_dim * mlp_dim + 3 * mlp_dim) + (mlp_dim + 1)
+    assert episodic.parameter_counts()["termination"] == head
+    assert episodic.parameter_counts()["total"] == base.parameter_counts()["total"] + head
+
+
+def test_two_hot_golden_values_and_round_trip() -> None:
+    th = TwoHot(101, -10.0, 10.0)
+    x = torch.tensor([[0.0], [math.expm1(0.1)], [-math.expm1(0.3)], [1e9], [-1e9]], dtype=torch.float64)
+    enc = th.encode(x)
+    assert torch.allclose(enc.sum(-1), torch.ones(5, dtype=torch.float64))
+    assert enc[0, 50] == 1.0
+    assert enc[1, 50] == pytest.approx(0.5) and enc[1, 51] == pytest.approx(0.5)  # bins are 0.2 apart
+    assert enc[2, 48] == pytest.approx(0.5) and enc[2, 49] == pytest.approx(0.5)
+    assert enc[3, 100] == 1.0 and enc[4, 0] == 1.0  # clamped to the range
+    y = torch.linspace(-500, 500, 41, dtype=torch.float64)[:, None]
+    assert torch.allclose(th.decode(torch.log(th.encode(y))), y, rtol=1e-9, atol=1e-9)
+    assert torch.allclose(symexp(symlog(y)), y, rtol=1e-12)
+    # soft cross-entropy: uniform logits cost log(101) whatever the target
+    assert th.cross_entropy(torch.zeros(3, 101), torch.tensor([[0.0], [2.0], [-7.0]])).squeeze(
+        -1
+    ).tolist() == pytest.approx([math.log(101)] * 3)
+
+
+def test_simnorm_sums_to_one_per_group() -> None:
+    x = torch.randn(4, 3, 32)
+    y = SimNorm(8)(x).view(4, 3, 4, 8)
+    assert torch.allclose(y.sum(-1), torch.ones(4, 3, 4)) and (y > 0).all()
+    with pytest.raises(ValueError, match="do not divide"):
+        SimNorm(8)(torch.randn(2, 12))
+
+
+class KnownOptimum(TDMPC2WorldModel):
+    """Reward -(a - a*)^2 summed over action dims, static latents, zero terminal value."""
+
+    best = torch.tensor([0.3, -0.6])
+
+    def next(self, z, a, params=None):  # noqa: ANN001, ANN201
+        return z
+
+    def reward(self, z, a, params=None):  # noqa: ANN001, ANN201
+        return torch.log(self.two_hot.encode(-((a - self.best) ** 2).sum(-1, keepdim=True)))
+
+    def Q(self, z, a, heads=None, target=False, detach=False, params=None):  # noqa: ANN001, ANN201
+        n = len(heads) if heads is not None else self.dims.num_q
+        return torch.log(self.two_hot.encode(torch.zeros(n, *z.shape[:-1], 1)))
+
+
+def test_planner_finds_the_best_action_of_a_known_model() -> None:
+    torch.manual_seed(0)
+    wm = KnownOptimum(WorldModelDims(3, 2, latent_dim=8, enc_dim=16, mlp_dim=16, num_q=2)).eval()
+    z = torch.zeros(1, 8)
+    action, mean = plan(wm, z, None, MPPIConfig(), discount=0.99, eval_mode=True)
+    assert action.shape == (2,) and mean.shape == (3, 2)
+    assert torch.allclose(action, KnownOptimum.best, atol=0.05), action
+    assert torch.allclose(mean[0], KnownOptimum.best, atol=0.05)
+    # with exploration noise, actions scatter around it but stay in [-1, 1]
+    noisy = torch.stack([plan(wm, z, mean, MPPIConfig(iterations=2), 0.99, eval_mode=False)[0] for _ in range(20)])
+    assert noisy.abs().max() <= 1 and not torch.allclose(noisy[0], noisy[1])
+
+
+def test_discount_and_paper_radius() -> None:
+    cfg = TDMPC2Config()
+    assert discount_for(500, cfg) == pytest.approx(0.99)
+    assert discount_for(10, cfg) == 0.95 and discount_for(100_000, cfg) == 0.995
+    assert paper_rho("dmc/dog-run") == 2.5e-5
+    assert paper_rho("humanoidbench/h1hand-sit_simple-v0") == 5e-3
+    assert paper_rho("humanoidbench/h1hand-walk-v0") == 1.25e-3
+
+
+def episode(length: int, start: float, obs_dim: int = 2, act_dim: int = 1) -> dict[str, torch.Tensor]:
+    """Entries whose obs carry (start + index) so windows can be checked."""
+    idx = start + torch.arange(length + 1, dtype=torch.float32)
+    return {
+        "obs": idx[:, None].expand(-1, obs_dim).clone(),
+        "action": idx[:, None].expand(-1, act_dim).clone(),
+        "reward": idx.clone(),
+        "terminated": torch.zeros(length + 1),
+    }
+
+
+def test_buffer_samples_consecutive_windows_within_one_episode() -> None:
+    buf = EpisodeBuffer(capacity=10_000, horizon=3, batch_size=512)
+    buf.add(episode(10, 0.0))
+    buf.add(episode(20, 1000.0))
+    b = buf.sample(np.random.default_rng(0))
+    assert b["obs"].shape == (4, 512, 2) and b["action"].shape == (3, 512, 1) and b["reward"].shape == (3, 512, 1)
+    first = b["obs"][0, :, 0]
+    assert torch.equal(b["obs"][:, :, 0], first + torch.arange(4.0)[:, None])  # consecutive
+    assert torch.equal(b["action"][:, :, 0], first + torch.arange(1.0, 4.0)[:, None])  # the actions that led there
+    starts = set(first.tolist())
+    assert starts <= set(range(0, 8)) | set(range(1000, 1018))  # never across or past an episode
+    assert len(starts) == 8 + 18  # every window gets drawn
+
+
+def test_buffer_drops_oldest_episodes_beyond_capacity_and_round_trips() -> None:
+    buf = EpisodeBuffer(capacity=25, horizon=3, batch_size=64)
+    for i in range(4):
+        buf.add(episode(10, 100.0 * i))
+    assert len(buf) == 22 and buf.num_episodes == 4  # two episodes of 11 entries remain
+    starts = set(buf.sample(np.random.default_rng(1))["obs"][0, :, 0].tolist())
+    assert min(starts) >= 200
+    clone = EpisodeBuffer(capacity=25, horizon=3, batch_size=64)
+    clone.load_state_dict(buf.state_dict())
+    a, b = buf.sample(np.random.default_rng(5)), clone.sample(np.random.default_rng(5))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(ValueError, match="shorter than one window"):
+        buf.add(episode(2, 0.0))
+
+
+def test_config_presets_overrides_and_errors() -> None:
+    cfg = build(TDMPC2Config, {"task": "dmc/cartpole-swingup", "model_size": 1, "mlp_dim": 64})
+    assert (cfg.latent_dim, cfg.num_q, cfg.mlp_dim) == (128, 2, 64)
+    assert cfg.sam.rho == 2.5e-5 and cfg.sam.target == "dynamics" and cfg.sam.mode == "term"
+    assert build(TDMPC2Config, {"sam.rho": 0}).sam.rho == 0
+    with pytest.raises(ConfigError, match="did you mean sam.rho"):
+        build(TDMPC2Config, {"sam.rhoo": 1})
+    with pytest.raises(ConfigError, match=r"sam.target must be one of .*'dynamics\+encoder'.*got 'dynamic'"):
+        build(TDMPC2Config, {"sam.target": "dynamic"})
+    with pytest.raises(ConfigError, match="model_size must be one of"):
+        build(TDMPC2Config, {"model_size": 3})
+    with pytest.raises(ConfigError, match="steps"):
+        build(TDMPC2Config, {"steps": "many"})
+    with pytest.raises(ConfigError, match="sam.mode must be one of"):
+        build(TDMPC2Config, {"sam.mode": "half"})
