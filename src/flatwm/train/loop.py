@@ -153,6 +153,11 @@ class Trainer:
         self.cfg, self.env, self.agent, self.run_dir, self.device = cfg, env, agent, run_dir, device
         self.episode_length = env.max_episode_steps
         self.seed_steps = seed_steps(cfg, self.episode_length)
+        if self.seed_steps < self.episode_length:
+            raise ValueError(
+                f"seed_steps={self.seed_steps} is shorter than one episode of {cfg.task} ({self.episode_length} steps): "
+                "the replay buffer would be empty when learning starts; use seed_steps >= the episode length or -1"
+            )
         self.buffer = EpisodeBuffer(min(cfg.buffer_size, cfg.steps + self.episode_length), cfg.horizon, cfg.batch_size)
         self.rng = np.random.default_rng(cfg.seed)
         self.state = LoopState(next_checkpoint=cfg.checkpoint_freq)
@@ -176,7 +181,8 @@ class Trainer:
 
     def save(self) -> None:
         s = self.state
-        s.elapsed = self._elapsed()
+        loop = dataclasses.asdict(s)
+        loop["elapsed"] = self._elapsed()
         checkpoint.save(
             self.checkpoint_path,
             {
@@ -184,7 +190,7 @@ class Trainer:
                 "config": to_dict(self.cfg),
                 "agent": self.agent.state_dict(),
                 "buffer": self.buffer.state_dict() if self.cfg.save_buffer else None,
-                "loop": dataclasses.asdict(s),
+                "loop": loop,
                 "rng": {
                     "global": global_rng_state(),
                     "loop": self.rng.bit_generator.state,
