@@ -33,9 +33,10 @@ test-slow: setup
 
 bench: setup
 	$(BIN)/python benchmarks/sam_overhead.py
+	$(BIN)/python benchmarks/tdmpc2.py
 
 demo: setup
-	$(BIN)/python examples/quickstart.py
+	$(BIN)/python examples/demo.py
 
 lint: setup
 	$(BIN)/python -m ruff check src tests benchmarks examples

@@ -18,8 +18,6 @@ import argparse
 import copy
 import json
 import platform
-import statistics
-import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -28,6 +26,7 @@ from torch import Tensor, nn
 from torch.func import functional_call
 
 import flatwm
+from flatwm.bench import time_interleaved
 from flatwm.optim import SAM, sam_objective
 
 RESULTS = Path(__file__).parent / "results" / "sam_overhead.json"
@@ -42,17 +41,6 @@ def mlp(widths: list[int]) -> nn.Sequential:
 
 def count(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
-
-
-def interleaved(cases: dict[str, Callable[[], None]], repeats: int, warmup: int = 3) -> dict[str, list[float]]:
-    times: dict[str, list[float]] = {name: [] for name in cases}
-    for i in range(warmup + repeats):
-        for name, fn in cases.items():
-            start = time.perf_counter()
-            fn()
-            if i >= warmup:
-                times[name].append(time.perf_counter() - start)
-    return times
 
 
 def bench_mlp(repeats: int) -> dict:
@@ -76,8 +64,8 @@ def bench_mlp(repeats: int) -> dict:
         loss(sam_model).backward()
         sam.step(lambda: loss(sam_model).backward())
 
-    t = interleaved({"adam": adam_step, "sam": sam_step}, repeats)
-    adam_s, sam_s = statistics.median(t["adam"]), statistics.median(t["sam"])
+    t = time_interleaved({"adam": adam_step, "sam": sam_step}, repeats)
+    adam_s, sam_s = t["adam"]["median_s"], t["sam"]["median_s"]
     return {
         "params": count(base),
         "batch": 256,
@@ -156,8 +144,8 @@ def bench_world_model(repeats: int, horizon: int = 3, batch: int = 256) -> dict:
         weighted(terms(models["full_sam"])[0]).backward()
         full.step(lambda: weighted(terms(models["full_sam"])[0]).backward())
 
-    t = interleaved({"adam": adam_step, "term_sam": term_sam_step, "full_sam": full_sam_step}, repeats)
-    med = {k: statistics.median(v) for k, v in t.items()}
+    t = time_interleaved({"adam": adam_step, "term_sam": term_sam_step, "full_sam": full_sam_step}, repeats)
+    med = {k: v["median_s"] for k, v in t.items()}
     return {
         "params": count(base),
         "dynamics_params": count(base.dynamics),

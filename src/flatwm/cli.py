@@ -102,10 +102,36 @@ def cmd_describe(overrides: Sequence[str]) -> int:
     return 0
 
 
+def cmd_bench(overrides: Sequence[str]) -> int:
+    from flatwm.bench import bench_tdmpc2
+
+    args = list(overrides)
+    what = args.pop(0) if args and "=" not in args[0] else "tdmpc2"
+    if what != "tdmpc2":
+        raise ConfigError(f"flatwm bench knows 'tdmpc2', got {what!r}")
+    values = parse_overrides(args)
+    out = values.pop("out", None)
+    allowed = {"task", "model_size", "batch_size", "repeats", "warmup", "threads", "device", "rho"}
+    bad = set(values) - allowed
+    if bad:
+        raise ConfigError(f"flatwm bench takes {sorted(allowed)} and out=PATH, got {sorted(bad)}")
+    result = bench_tdmpc2(**values)
+    text = json.dumps(result, indent=2)
+    if out:
+        Path(str(out)).parent.mkdir(parents=True, exist_ok=True)
+        Path(str(out)).write_text(text + "\n")
+    print(text)
+    return 0
+
+
 COMMANDS = {
     "train": (cmd_train, "train an agent: flatwm train agent=tdmpc2 task=dmc/dog-run [key=value ...]"),
     "eval": (cmd_eval, "evaluate a checkpoint: flatwm eval checkpoint=PATH [eval_episodes=N seed=S]"),
     "describe": (cmd_describe, "print shapes and parameter counts: flatwm describe agent=tdmpc2 task=dmc/dog-run"),
+    "bench": (
+        cmd_bench,
+        "time TD-MPC2 updates (SAM off/term/full) and act(): flatwm bench tdmpc2 [task=dmc/dog-run repeats=20 out=PATH]",
+    ),
 }
 
 

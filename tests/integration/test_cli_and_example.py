@@ -37,3 +37,15 @@ def test_quickstart_runs_and_reports_both_models() -> None:
     for row in rows[1:]:
         eigenvalues = row[row.index("[") + 1 : row.index("]")].split(",")
         assert len(eigenvalues) == 3 and all(float(e) > 0 for e in eigenvalues)
+
+
+def test_bench_command_writes_its_json(tmp_path: Path) -> None:
+    out = tmp_path / "tdmpc2.json"
+    args = ["bench", "tdmpc2", "task=dmc/cartpole-swingup", "model_size=1", "batch_size=16", "repeats=1", "warmup=0"]
+    assert main([*args, f"out={out}"]) == 0
+    import json
+
+    result = json.loads(out.read_text())
+    assert set(result["timings"]) == {"update_off", "update_term", "update_full", "act"}
+    assert result["parameters"] == 1_198_257 and result["term_over_off"] > 0
+    assert main(["bench", "twister"]) == 2

@@ -161,3 +161,15 @@ def test_config_presets_overrides_and_errors() -> None:
         build(TDMPC2Config, {"steps": "many"})
     with pytest.raises(ConfigError, match="sam.mode must be one of"):
         build(TDMPC2Config, {"sam.mode": "half"})
+
+
+def test_env_registry_names_bad_tasks_and_missing_extras(monkeypatch: pytest.MonkeyPatch) -> None:
+    from flatwm.envs import registry
+
+    with pytest.raises(ValueError, match=r"unknown suite 'dm' .*did you mean 'dmc'"):
+        registry.make("dm/dog-run", 0)
+    with pytest.raises(ValueError, match=r"a task is '<suite>/<name>'"):
+        registry.make("dog-run", 0)
+    monkeypatch.setitem(registry.SUITES, "fake", registry.Suite("flatwm.envs._not_installed", "fakeextra", "a suite"))
+    with pytest.raises(ImportError, match=r"pip install 'flatwm\[fakeextra\]'"):
+        registry.make("fake/task", 0)

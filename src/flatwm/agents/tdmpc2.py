@@ -91,6 +91,7 @@ class TDMPC2Config(RunConfig):
     dropout: float = option(0.01, "dropout in the first layer of each Q-head")
     simnorm_dim: int = option(8, "SimNorm group size")
     episodic: str = option("auto", "termination head: true, false, or auto (from the environment)")
+    compile: bool = option(False, "torch.compile each network (worth it on GPUs; off by default on CPU)")
     # SAM
     sam: SAMConfig = option(SAMConfig(rho=-1.0), "SAM on one part of training (sam.rho=-1: the paper's radius)")
 
@@ -165,6 +166,12 @@ class TDMPC2Agent:
         )
         self.model = TDMPC2WorldModel(self.dims).to(device).eval()
         m = self.model
+        if cfg.compile:
+            # in place, so parameter names (and checkpoints) stay as they are
+            for net in (m.encoder, m.dynamics, m.reward_head, m.pi_head, *m.Qs.heads, *m.target_Qs.heads):
+                net.compile(dynamic=False)
+            if m.termination_head is not None:
+                m.termination_head.compile(dynamic=False)
         groups = [
             {"params": list(m.encoder.parameters()), "lr": cfg.lr * cfg.enc_lr_scale},
             {"params": list(m.dynamics.parameters())},

@@ -158,7 +158,9 @@ class Trainer:
                 f"seed_steps={self.seed_steps} is shorter than one episode of {cfg.task} ({self.episode_length} steps): "
                 "the replay buffer would be empty when learning starts; use seed_steps >= the episode length or -1"
             )
-        self.buffer = EpisodeBuffer(min(cfg.buffer_size, cfg.steps + self.episode_length), cfg.horizon, cfg.batch_size)
+        # capacity min(buffer_size, steps) as official, but never less than one whole episode
+        capacity = max(min(cfg.buffer_size, cfg.steps), self.episode_length + 1)
+        self.buffer = EpisodeBuffer(capacity, cfg.horizon, cfg.batch_size)
         self.rng = np.random.default_rng(cfg.seed)
         self.state = LoopState(next_checkpoint=cfg.checkpoint_freq)
         wandb = None
@@ -248,7 +250,6 @@ class Trainer:
         )
         obs: Tensor | None = None
         done = True
-        last_return = math.nan
         try:
             while s.step <= cfg.steps:
                 if done and cfg.checkpoint_freq > 0 and 0 < s.next_checkpoint <= s.step:
@@ -274,12 +275,11 @@ class Trainer:
                                 "the environment terminated an episode but the agent has no termination head; set episodic=true"
                             )
                         episode = _stack(s.entries)
-                        last_return = float(episode["reward"][1:].sum())
                         self.logger.log(
                             "train",
                             {
                                 **self._common(),
-                                "episode_reward": last_return,
+                                "episode_reward": float(episode["reward"][1:].sum()),
                                 "episode_length": len(s.entries) - 1,
                                 "episode_success": s.last_info.get("success", 0.0),
                                 **s.train_metrics,
@@ -304,6 +304,7 @@ class Trainer:
                 if s.step <= cfg.steps:
                     bar.update(1)
                     if done:
+                        last_return = float(sum(float(e["reward"]) for e in s.entries[1:]))
                         bar.set_postfix(ret=f"{last_return:.1f}", refresh=False)
             s.complete = True
             self.save()

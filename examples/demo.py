@@ -1,0 +1,65 @@
+"""The main job, short: TD-MPC2 + SAM (on the dynamics loss) learns dm_control cartpole-swingup.
+
+A real run of the published algorithm at model size 1 with the paper's DMC radius
+(sam.rho=2.5e-5). One thing differs from the official schedule, and it is labelled: the *demo
+preset* seeds with 1000 random steps instead of max(1000, 5 x 500) = 2500, so that the return
+rises within about a quarter of an hour on 2 CPU cores. Then the evaluation table is printed.
+
+    python examples/demo.py [--steps 2500] [--run-dir runs/demo-...] [key=value ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import time
+from pathlib import Path
+
+from flatwm.agents.tdmpc2 import TDMPC2Config
+from flatwm.config import build, parse_overrides
+from flatwm.train.run import train
+
+DEMO_PRESET = {
+    "task": "dmc/cartpole-swingup",
+    "model_size": 1,
+    "sam.rho": 2.5e-5,
+    "seed_steps": 1000,  # the demo preset's one change: official seeding would be 2500 steps
+    "eval_freq": 2500,  # evaluate before learning and at the end
+    "eval_episodes": 1,
+    "checkpoint_freq": 0,
+    "threads": 2,
+}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, default=2500, help="environment steps")
+    parser.add_argument("--run-dir", type=Path, default=None, help="default: runs/demo-<date>-<time>")
+    parser.add_argument("overrides", nargs="*", help="more key=value settings, as for flatwm train")
+    args = parser.parse_args()
+    run_dir = args.run_dir or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
+    cfg = build(
+        TDMPC2Config, {**DEMO_PRESET, "steps": args.steps, "run_dir": str(run_dir), **parse_overrides(args.overrides)}
+    )
+    print(
+        f"demo: TD-MPC2 + SAM (rho={cfg.sam.rho:g}, target={cfg.sam.target}) on {cfg.task}, {cfg.steps} steps -> {run_dir}"
+    )
+    train(cfg)
+    with (run_dir / "eval.csv").open(newline="") as f:
+        evals = list(csv.DictReader(f))
+    print(f"\n{'step':>6s} {'return':>8s} {'|V - V-hat|':>12s} {'wall s':>8s}")
+    for row in evals:
+        print(
+            f"{int(row['step']):6d} {float(row['episode_reward']):8.1f} {float(row['value_abs_error']):12.2f} {float(row['elapsed_time']):8.0f}"
+        )
+    with (run_dir / "train.csv").open(newline="") as f:
+        episodes = list(csv.DictReader(f))
+    print(
+        "training episodes (return at each episode end): "
+        + ", ".join(f"{int(r['step'])}: {float(r['episode_reward']):.0f}" for r in episodes)
+    )
+    print(f"\nrun directory: {run_dir} (config.json, eval.csv, train.csv, value_error.csv, checkpoint.pt)")
+
+
+if __name__ == "__main__":
+    main()
