@@ -1,5 +1,5 @@
 """TD-MPC2 update and act() timings on dog-run and cartpole-swingup shapes (model size 5, batch 256),
-SAM off / term / full, written to ``benchmarks/results/tdmpc2.json``.
+SAM off / term / full, eager and (dog-run) with compile=true, written to ``benchmarks/results/tdmpc2.json``.
 
     python benchmarks/tdmpc2.py [--repeats 20] [--threads 2]
 """
@@ -21,9 +21,13 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
     parser.add_argument("--out", type=Path, default=RESULTS, help="where to write the JSON results")
     args = parser.parse_args()
+    runs = {"dmc/dog-run": ("dmc/dog-run", False), "dmc/cartpole-swingup": ("dmc/cartpole-swingup", False)}
+    runs["dmc/dog-run compile=true"] = ("dmc/dog-run", True)
     results = {
-        task: bench_tdmpc2(task=task, model_size=5, batch_size=256, repeats=args.repeats, threads=args.threads)
-        for task in ("dmc/dog-run", "dmc/cartpole-swingup")
+        name: bench_tdmpc2(
+            task=task, model_size=5, batch_size=256, repeats=args.repeats, threads=args.threads, compile=c
+        )
+        for name, (task, c) in runs.items()
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2) + "\n")

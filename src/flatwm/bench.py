@@ -83,12 +83,16 @@ def bench_tdmpc2(
     threads: int = 2,
     device: str = "cpu",
     rho: float = 2.5e-5,
+    compile: bool = False,
 ) -> dict[str, Any]:
     if threads > 0:
         torch.set_num_threads(threads)
     obs_dim, act_dim = _shapes(task)
     dev = torch.device(device)
-    base_cfg = build(TDMPC2Config, {"task": task, "model_size": model_size, "batch_size": batch_size, "sam.rho": 0.0})
+    base_cfg = build(
+        TDMPC2Config,
+        {"task": task, "model_size": model_size, "batch_size": batch_size, "sam.rho": 0.0, "compile": compile},
+    )
     torch.manual_seed(0)
     plain = TDMPC2Agent(base_cfg, obs_dim, act_dim, EPISODE, False, dev)
     agents = {"off": plain}
@@ -123,6 +127,7 @@ def bench_tdmpc2(
         "batch_size": batch_size,
         "mppi_iterations": plain.mppi.iterations,
         "sam_rho": rho,
+        "compile": compile,
         "repeats": repeats,
         "warmup": warmup,
         "timings": timed,

@@ -111,7 +111,7 @@ def cmd_bench(overrides: Sequence[str]) -> int:
         raise ConfigError(f"flatwm bench knows 'tdmpc2', got {what!r}")
     values = parse_overrides(args)
     out = values.pop("out", None)
-    allowed = {"task", "model_size", "batch_size", "repeats", "warmup", "threads", "device", "rho"}
+    allowed = {"task", "model_size", "batch_size", "repeats", "warmup", "threads", "device", "rho", "compile"}
     bad = set(values) - allowed
     if bad:
         raise ConfigError(f"flatwm bench takes {sorted(allowed)} and out=PATH, got {sorted(bad)}")

@@ -167,11 +167,18 @@ class TDMPC2Agent:
         self.model = TDMPC2WorldModel(self.dims).to(device).eval()
         m = self.model
         if cfg.compile:
+            # SAM backpropagates the first pass with retain_graph=True, which donated buffers forbid
+            import torch._dynamo.config as dynamo_config
+            import torch._functorch.config as functorch_config
+
+            functorch_config.donated_buffer = False
+            # the networks share their layers' code, one compiled variant per shape and network
+            dynamo_config.recompile_limit = max(dynamo_config.recompile_limit, 64)
             # in place, so parameter names (and checkpoints) stay as they are
             for net in (m.encoder, m.dynamics, m.reward_head, m.pi_head, *m.Qs.heads, *m.target_Qs.heads):
-                net.compile(dynamic=False)
+                net.compile()
             if m.termination_head is not None:
-                m.termination_head.compile(dynamic=False)
+                m.termination_head.compile()
         groups = [
             {"params": list(m.encoder.parameters()), "lr": cfg.lr * cfg.enc_lr_scale},
             {"params": list(m.dynamics.parameters())},
