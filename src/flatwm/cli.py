@@ -124,6 +124,38 @@ def cmd_bench(overrides: Sequence[str]) -> int:
     return 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from flatwm.experiments import expand, load_spec
+    from flatwm.experiments.local import default_workers, run_local, run_state
+
+    spec = load_spec(Path(args.spec))
+    runs = expand(spec, Path(args.out))
+    if args.dry_run:
+        print(f"{len(runs)} runs of sweep {spec['name']!r} under {Path(args.out) / str(spec['name'])}:")
+        for r in runs:
+            print(f"  {r.id}  {run_state(r.run_dir):9s}  {r.label()}")
+        return 0
+    workers = args.workers or default_workers(args.threads)
+    print(f"sweep {spec['name']!r}: {len(runs)} runs, {workers} workers x {args.threads} threads, engine {args.engine}")
+
+    def report(outcome, done: int, total: int) -> None:  # noqa: ANN001
+        tail = f" ({outcome.seconds:.0f} s)" if outcome.seconds else ""
+        why = f": {outcome.error.strip().splitlines()[-1]}" if outcome.error else ""
+        print(f"[{done}/{total}] {outcome.status:8s} {outcome.run.label()}{tail}{why}", flush=True)
+
+    if args.engine == "ray":
+        from flatwm.experiments.ray import run_ray
+
+        outcomes = run_ray(runs, args.threads, args.gpus, args.retries, args.address, report)
+    else:
+        outcomes = run_local(runs, workers, args.threads, args.retries, report)
+    failed = [o for o in outcomes if o.status == "failed"]
+    print(
+        f"{len(outcomes) - len(failed)} of {len(outcomes)} runs complete; {len(failed)} failed (tracebacks in failure.txt)"
+    )
+    return 1 if failed else 0
+
+
 COMMANDS = {
     "train": (cmd_train, "train an agent: flatwm train agent=tdmpc2 task=dmc/dog-run [key=value ...]"),
     "eval": (cmd_eval, "evaluate a checkpoint: flatwm eval checkpoint=PATH [eval_episodes=N seed=S]"),
@@ -146,6 +178,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=_version_text())
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sweep = sub.add_parser("sweep", help="run a sweep spec (YAML): flatwm sweep SPEC [--dry-run]")
+    sweep.add_argument("spec", help="the sweep spec, e.g. experiments/cpu-mini.yaml")
+    sweep.add_argument("--out", default="runs", help="where the sweep's run directories go (default: runs)")
+    sweep.add_argument("--dry-run", action="store_true", help="list the runs and their state, run nothing")
+    sweep.add_argument("--engine", choices=["local", "ray"], default="local", help="a local process pool, or Ray")
+    sweep.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
+    sweep.add_argument("--workers", type=int, default=0, help="local runs at once (default: cores / threads)")
+    sweep.add_argument("--threads", type=int, default=1, help="torch threads (CPUs) per run")
+    sweep.add_argument("--gpus", type=float, default=0.0, help="GPUs per run (Ray)")
+    sweep.add_argument("--retries", type=int, default=0, help="further attempts for a failing run")
     for name, (_, text) in COMMANDS.items():
         p = sub.add_parser(name, help=text, description=text, add_help=False)
         p.add_argument("-h", "--help", action="store_true", help="show the keys this command takes")
@@ -159,6 +201,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
+    if args.command == "sweep":
+        try:
+            return cmd_sweep(args)
+        except (ConfigError, ValueError, KeyError, FileNotFoundError, ImportError) as err:
+            print(f"flatwm sweep: error: {err}", file=sys.stderr)
+            return 2
     if args.help:
         print(COMMANDS[args.command][1])
         if args.command in ("train", "describe"):

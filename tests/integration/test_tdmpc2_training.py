@@ -165,3 +165,11 @@ def test_cli_describe_eval_and_errors(tmp_path: Path) -> None:
         out = flatwm(*args)
         assert out.returncode == 2 and message in out.stderr, (args, out.stderr)
     assert checkpoint.load(run_dir / checkpoint.CHECKPOINT)["loop"]["complete"]  # nothing lost
+
+
+def test_gym_task_needs_a_box_action_space() -> None:
+    pytest.importorskip("gymnasium")
+    from flatwm.envs import make
+
+    with pytest.raises(ValueError, match=r"gym/CartPole-v1 has a Discrete action space"):
+        make("gym/CartPole-v1", 0)

@@ -1,0 +1,134 @@
+"""Sweep specs: a YAML grid of tasks x seeds x variants x (any key) -> runs with stable ids.
+
+    name: cpu-mini
+    agent: tdmpc2
+    tasks: [dmc/cartpole-swingup, dmc/reacher-easy]
+    seeds: [1, 2, 3]
+    variants:                       # a name and its overrides
+      - {name: tdmpc2, overrides: {sam.rho: 0.0}}
+      - {name: tdmpc2_sam, overrides: {sam.rho: 2.5e-5}}
+    grid: {model_size: [1]}         # optional: the product over any keys
+    overrides: {steps: 20000}       # the budget, for every run
+
+A run's id is a hash of its resolved config (less the keys that do not change its result:
+where it writes, devices, threads, progress, resume), so the same run gets the same id
+whatever the spec's order, and a changed setting gets a new one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from omegaconf import OmegaConf
+
+from flatwm.agents import agent_module
+from flatwm.config import ConfigError, build, to_dict
+
+# settings that say where or how fast a run goes, not what it computes
+NOT_IN_ID = (
+    "run_dir",
+    "resume",
+    "progress",
+    "device",
+    "threads",
+    "enable_wandb",
+    "wandb_project",
+    "wandb_entity",
+    "exp_name",
+)
+SPEC_KEYS = {"name", "agent", "tasks", "seeds", "variants", "grid", "overrides"}
+
+
+@dataclass(frozen=True)
+class Run:
+    id: str
+    spec: str
+    task: str
+    seed: int
+    variant: str
+    grid: dict[str, Any]
+    overrides: dict[str, Any]  # everything to pass to the agent's config, run_dir included
+    run_dir: Path
+
+    def config(self) -> Any:
+        return build(agent_module(self.overrides["agent"]).Config, self.overrides)
+
+    def label(self) -> str:
+        extra = ",".join(f"{k}={v}" for k, v in self.grid.items())
+        return f"{self.task} {self.variant}{' ' + extra if extra else ''} seed={self.seed}"
+
+
+def run_id(cfg: Any) -> str:
+    resolved = {k: v for k, v in to_dict(cfg).items() if k not in NOT_IN_ID}
+    return hashlib.sha256(json.dumps(resolved, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def _as_list(spec: Mapping[str, Any], key: str) -> list[Any]:
+    value = spec.get(key)
+    if not isinstance(value, list) or not value:
+        raise ConfigError(f"sweep spec needs '{key}' as a non-empty list, got {value!r}")
+    return value
+
+
+def load_spec(path: Path) -> dict[str, Any]:
+    if not path.exists():
+        raise FileNotFoundError(f"no sweep spec at {path}")
+    spec = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+    if not isinstance(spec, dict):
+        raise ConfigError(f"{path} must hold a mapping with keys {sorted(SPEC_KEYS)}")
+    spec.setdefault("name", path.stem)
+    return spec
+
+
+def expand(spec: Mapping[str, Any], out: Path) -> list[Run]:
+    """Every run of a spec, its config built (so a bad key fails here, naming the run)."""
+    unknown = set(spec) - SPEC_KEYS
+    if unknown:
+        raise ConfigError(f"unknown sweep spec keys {sorted(unknown)}; a spec has {sorted(SPEC_KEYS)}")
+    name, agent = str(spec["name"]), str(spec.get("agent", "tdmpc2"))
+    variants = spec.get("variants") or [{"name": "default", "overrides": {}}]
+    for v in variants:
+        if not isinstance(v, Mapping) or "name" not in v or set(v) - {"name", "overrides"}:
+            raise ConfigError(f"each variant is {{name: ..., overrides: {{...}}}}, got {v!r}")
+    names = [v["name"] for v in variants]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"variant names must be unique, got {names}")
+    grid = dict(spec.get("grid") or {})
+    for key, values in grid.items():
+        if not isinstance(values, list) or not values:
+            raise ConfigError(f"grid key {key!r} needs a non-empty list of values, got {values!r}")
+    budget = dict(spec.get("overrides") or {})
+    runs: list[Run] = []
+    for task, seed, variant in itertools.product(_as_list(spec, "tasks"), _as_list(spec, "seeds"), variants):
+        for point in itertools.product(*grid.values()) if grid else [()]:
+            cell = dict(zip(grid, point))
+            overrides = {
+                "agent": agent,
+                **budget,
+                **cell,
+                **dict(variant.get("overrides") or {}),
+                "task": task,
+                "seed": seed,
+            }
+            label = f"{task} {variant['name']} {cell} seed={seed}"
+            try:
+                cfg = build(agent_module(agent).Config, overrides)
+            except ConfigError as err:
+                raise ConfigError(f"run {label}: {err}") from None
+            rid = run_id(cfg)
+            cell_dir = "-".join(f"{k}={v}" for k, v in cell.items()) or "_"
+            run_dir = out / name / task.replace("/", "-") / variant["name"] / cell_dir / f"seed{seed}-{rid}"
+            runs.append(
+                Run(rid, name, task, int(seed), variant["name"], cell, {**overrides, "run_dir": str(run_dir)}, run_dir)
+            )
+    ids = [r.id for r in runs]
+    if len(set(ids)) != len(ids):
+        dupes = sorted({r.label() for r in runs if ids.count(r.id) > 1})
+        raise ConfigError(f"the spec yields identical runs (same resolved config): {dupes}")
+    return runs

@@ -1,0 +1,103 @@
+"""Sweeps run for real: a tiny 2 x 2 grid through the local pool and through a local Ray."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("dm_control")
+
+from flatwm.agents.tdmpc2 import TDMPC2Agent  # noqa: E402
+from flatwm.experiments import expand  # noqa: E402
+from flatwm.experiments.local import execute, run_local, run_state  # noqa: E402
+from flatwm.train import checkpoint  # noqa: E402
+
+TINY = {
+    "model_size": 1,
+    "latent_dim": 16,
+    "mlp_dim": 32,
+    "enc_dim": 32,
+    "num_samples": 32,
+    "num_elites": 4,
+    "num_pi_trajs": 4,
+    "iterations": 1,
+    "batch_size": 16,
+    "seed_steps": 500,
+    "steps": 1000,
+    "eval_freq": 1000,
+    "eval_episodes": 1,
+    "checkpoint_freq": 500,
+    "progress": False,
+}
+SPEC = {
+    "name": "tiny",
+    "agent": "tdmpc2",
+    # the second task does not exist: its runs fail when they start, and must not stop the others
+    "tasks": ["dmc/cartpole-swingup", "dmc/no-such-task"],
+    "seeds": [1],
+    "variants": [{"name": "base", "overrides": {"sam.rho": 0.0}}, {"name": "sam", "overrides": {"sam.rho": 1e-3}}],
+    "overrides": TINY,
+}
+
+
+def test_local_sweep_isolates_failures_skips_and_resumes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    runs = expand(SPEC, tmp_path)
+    seen: list[tuple[str, str]] = []
+    outcomes = run_local(
+        runs, workers=2, threads_per_run=1, retries=1, report=lambda o, d, t: seen.append((o.run.task, o.status))
+    )
+    by_task = {}
+    for o in outcomes:
+        by_task.setdefault(o.run.task, []).append(o)
+    assert [o.status for o in by_task["dmc/cartpole-swingup"]] == ["complete", "complete"]
+    assert all(
+        o.status == "failed" and o.attempts == 2 and "unknown task" in o.error for o in by_task["dmc/no-such-task"]
+    )
+    for r in runs:
+        if r.task == "dmc/no-such-task":
+            assert "unknown task 'dmc/no-such-task'" in (r.run_dir / "failure.txt").read_text()
+        else:
+            assert run_state(r.run_dir) == "complete" and (r.run_dir / "eval.csv").exists()
+    status = json.loads((tmp_path / "tiny" / "status.json").read_text())
+    assert sorted(s["status"] for s in status) == ["complete", "complete", "failed", "failed"]
+    assert len(seen) == 4
+
+    # a second invocation skips what is complete; a run interrupted after a checkpoint resumes
+    good = [r for r in runs if r.task == "dmc/cartpole-swingup"]
+    interrupted = good[0]
+    stamp = (interrupted.run_dir / "eval.csv").read_text()
+    for name in list(interrupted.run_dir.iterdir()):
+        name.unlink()
+    calls = {"n": 0}
+    original = TDMPC2Agent.update
+
+    def dies(self: TDMPC2Agent, batch: dict) -> dict:
+        calls["n"] += 1
+        if calls["n"] == 600:
+            raise KeyboardInterrupt("killed")
+        return original(self, batch)
+
+    monkeypatch.setattr(TDMPC2Agent, "update", dies)
+    with pytest.raises(KeyboardInterrupt):
+        execute(dataclasses.replace(interrupted, overrides={**interrupted.overrides, "threads": 1}), 0)
+    monkeypatch.setattr(TDMPC2Agent, "update", original)
+    assert run_state(interrupted.run_dir) == "resumable"
+    again = run_local(good, workers=1, threads_per_run=1)
+    assert sorted(o.status for o in again) == ["complete", "skipped"]
+    assert (interrupted.run_dir / "eval.csv").read_text().split("\n")[0] == stamp.split("\n")[0]
+    assert checkpoint.load(interrupted.run_dir / checkpoint.CHECKPOINT)["loop"]["complete"]
+
+
+def test_ray_sweep_runs_each_run_as_a_task(tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    from flatwm.experiments.ray import run_ray
+
+    spec = {**SPEC, "tasks": ["dmc/cartpole-swingup"], "overrides": {**TINY, "steps": 600, "eval_freq": 500}}
+    runs = expand(spec, tmp_path)
+    outcomes = run_ray(runs, threads_per_run=1, retries=0)
+    assert sorted(o.status for o in outcomes) == ["complete", "complete"]
+    assert all(run_state(r.run_dir) == "complete" for r in runs)
+    assert sorted(o.status for o in run_ray(runs, threads_per_run=1)) == ["skipped", "skipped"]

@@ -1,0 +1,70 @@
+"""Sweep specs: expansion into runs, stable ids, errors that name the run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from flatwm.config import ConfigError
+from flatwm.experiments import expand, load_spec
+
+SPEC = {
+    "name": "mini",
+    "agent": "tdmpc2",
+    "tasks": ["dmc/cartpole-swingup", "dmc/reacher-easy"],
+    "seeds": [1, 2],
+    "variants": [{"name": "base", "overrides": {"sam.rho": 0.0}}, {"name": "sam", "overrides": {"sam.rho": 2.5e-5}}],
+    "grid": {"model_size": [1, 5]},
+    "overrides": {"steps": 1000},
+}
+
+
+def test_expansion_is_the_full_product_with_stable_ids(tmp_path: Path) -> None:
+    runs = expand(SPEC, tmp_path)
+    assert len(runs) == 2 * 2 * 2 * 2
+    assert len({r.id for r in runs}) == len(runs)
+    cfgs = {r.id: r.config() for r in runs}
+    assert {(c.task, c.seed, c.sam.rho, c.model_size, c.steps) for c in cfgs.values()} == {
+        (t, s, rho, m, 1000) for t in SPEC["tasks"] for s in (1, 2) for rho in (0.0, 2.5e-5) for m in (1, 5)
+    }
+    # the same runs in another order keep their ids; another budget changes them
+    shuffled = {**SPEC, "tasks": SPEC["tasks"][::-1], "seeds": [2, 1], "variants": SPEC["variants"][::-1]}
+    assert {r.id for r in expand(shuffled, tmp_path / "elsewhere")} == {r.id for r in runs}
+    longer = {**SPEC, "overrides": {"steps": 2000}}
+    assert not {r.id for r in expand(longer, tmp_path)} & {r.id for r in runs}
+    r = runs[0]
+    assert r.run_dir == tmp_path / "mini" / "dmc-cartpole-swingup" / "base" / "model_size=1" / f"seed1-{r.id}"
+    assert r.label() == "dmc/cartpole-swingup base model_size=1 seed=1"
+
+
+def test_bad_specs_are_refused_naming_the_problem(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"run dmc/cartpole-swingup base .*unknown config key 'sam.rhoo'"):
+        expand({**SPEC, "variants": [{"name": "base", "overrides": {"sam.rhoo": 0}}]}, tmp_path)
+    with pytest.raises(ConfigError, match="'seeds' as a non-empty list"):
+        expand({**SPEC, "seeds": 3}, tmp_path)
+    with pytest.raises(ConfigError, match="unknown sweep spec keys"):
+        expand({**SPEC, "taks": []}, tmp_path)
+    with pytest.raises(ConfigError, match="variant names must be unique"):
+        expand({**SPEC, "variants": [{"name": "a"}, {"name": "a"}]}, tmp_path)
+    with pytest.raises(ConfigError, match="identical runs"):
+        expand(
+            {
+                **SPEC,
+                "variants": [
+                    {"name": "a", "overrides": {"sam.rho": 0.0}},
+                    {"name": "b", "overrides": {"sam.rho": 0.0}},
+                ],
+            },
+            tmp_path,
+        )
+    with pytest.raises(FileNotFoundError, match="no sweep spec"):
+        load_spec(tmp_path / "missing.yaml")
+
+
+def test_shipped_specs_expand(tmp_path: Path) -> None:
+    root = Path(__file__).resolve().parents[2] / "experiments"
+    specs = sorted(root.glob("*.yaml"))
+    assert specs, "the repository ships sweep specs"
+    for path in specs:
+        assert expand(load_spec(path), tmp_path), path
