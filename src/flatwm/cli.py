@@ -156,6 +156,23 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
+def cmd_diagnose(args: argparse.Namespace) -> int:
+    from flatwm.diagnostics.run import OUTPUT, diagnose_run, find_runs
+
+    runs = find_runs(Path(args.path))
+    print(f"{'run':60s} {'lambda_max':>11s} {'R1':>10s} {'bound (no Omega)':>17s} {'|V - V-hat|':>12s}")
+    for run_dir in runs:
+        r = diagnose_run(run_dir, batches=args.batches, k=args.k, rho=args.rho, max_iter=args.max_iter, slq=args.slq)
+        measured = r["measured_value_error"]
+        shown = f"{measured['mean_abs_error']:12.3f}" if measured else f"{'-':>12s}"
+        print(
+            f"{str(run_dir)[-60:]:60s} {r['lambda_max_mean']:11.4g} {r['r1']['mean']:10.3g} "
+            f"{r['bound']['value_error_bound_without_omega']:17.4g} {shown}"
+        )
+    print(f"wrote {OUTPUT} in {len(runs)} run director{'y' if len(runs) == 1 else 'ies'}")
+    return 0
+
+
 COMMANDS = {
     "train": (cmd_train, "train an agent: flatwm train agent=tdmpc2 task=dmc/dog-run [key=value ...]"),
     "eval": (cmd_eval, "evaluate a checkpoint: flatwm eval checkpoint=PATH [eval_episodes=N seed=S]"),
@@ -188,6 +205,17 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--threads", type=int, default=1, help="torch threads (CPUs) per run")
     sweep.add_argument("--gpus", type=float, default=0.0, help="GPUs per run (Ray)")
     sweep.add_argument("--retries", type=int, default=0, help="further attempts for a failing run")
+    diagnose = sub.add_parser(
+        "diagnose", help="Hessian spectrum, sharpness and value-error bound of runs: flatwm diagnose RUN_OR_SWEEP"
+    )
+    diagnose.add_argument("path", help="a run directory, or a folder of runs (a sweep's)")
+    diagnose.add_argument("--batches", type=int, default=4, help="replay mini-batches to diagnose on")
+    diagnose.add_argument("--k", type=int, default=3, help="how many top Hessian eigenvalues")
+    diagnose.add_argument("--rho", type=float, default=0.05, help="radius of the first-order sharpness R1")
+    diagnose.add_argument("--max-iter", type=int, default=100, help="Lanczos steps (Hessian-vector products) at most")
+    diagnose.add_argument(
+        "--slq", action="store_true", help="also the eigenvalue density (stochastic Lanczos quadrature) and its plot"
+    )
     for name, (_, text) in COMMANDS.items():
         p = sub.add_parser(name, help=text, description=text, add_help=False)
         p.add_argument("-h", "--help", action="store_true", help="show the keys this command takes")
@@ -201,11 +229,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    if args.command == "sweep":
+    if args.command in ("sweep", "diagnose"):
         try:
-            return cmd_sweep(args)
+            return cmd_sweep(args) if args.command == "sweep" else cmd_diagnose(args)
         except (ConfigError, ValueError, KeyError, FileNotFoundError, ImportError) as err:
-            print(f"flatwm sweep: error: {err}", file=sys.stderr)
+            print(f"flatwm {args.command}: error: {err}", file=sys.stderr)
             return 2
     if args.help:
         print(COMMANDS[args.command][1])

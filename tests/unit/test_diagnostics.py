@@ -160,3 +160,22 @@ def test_bad_input_is_named() -> None:
         hessian_trace(loss_fn, [])
     with pytest.raises(ValueError, match="scalar tensor"):
         hessian_trace(lambda: model[0].weight, model)
+
+
+def test_slq_nodes_are_the_eigenvalues_when_lanczos_runs_to_completion() -> None:
+    import numpy as np
+
+    from flatwm.diagnostics.density import density, hessian_spectrum_slq
+
+    eigenvalues = [-2.0, -0.5, 0.1, 0.7, 1.5, 3.0, 4.5, 8.0]
+    _, w, loss_fn = quadratic(eigenvalues)
+    nodes, weights = hessian_spectrum_slq(loss_fn, [w], steps=8, probes=3)
+    assert nodes.shape == weights.shape == (3, 8)
+    for probe in nodes:
+        assert probe == pytest.approx(eigenvalues, abs=1e-8)
+    assert weights.sum(1) == pytest.approx([1.0, 1.0, 1.0])
+    grid = np.linspace(-5, 11, 4001)
+    dens = density(nodes, weights, grid, sigma=0.1)
+    assert float((dens * (grid[1] - grid[0])).sum()) == pytest.approx(1.0, abs=1e-6)
+    with pytest.raises(ValueError, match="sigma must be > 0"):
+        density(nodes, weights, grid, 0.0)

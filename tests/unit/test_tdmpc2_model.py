@@ -135,7 +135,7 @@ def test_buffer_drops_oldest_episodes_beyond_capacity_and_round_trips() -> None:
     buf = EpisodeBuffer(capacity=25, horizon=3, batch_size=64)
     for i in range(4):
         buf.add(episode(10, 100.0 * i))
-    assert len(buf) == 22 and buf.num_episodes == 4  # two episodes of 11 entries remain
+    assert len(buf) == 22 and buf.num_episodes == 4 and buf.transitions == 20  # two episodes of 11 entries remain
     starts = set(buf.sample(np.random.default_rng(1))["obs"][0, :, 0].tolist())
     assert min(starts) >= 200
     clone = EpisodeBuffer(capacity=25, horizon=3, batch_size=64)

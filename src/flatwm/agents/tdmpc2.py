@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -412,6 +412,22 @@ class TDMPC2Agent:
             "pi_scale": float(self.scale.value),
             "sam": stats,
         }
+
+    # ---- diagnostics ----------------------------------------------------------------------
+
+    def dynamics_loss(self, batch: dict[str, Tensor]) -> tuple[Callable[[], Tensor], dict[str, Tensor], Tensor]:
+        """The consistency loss on ``batch`` as a zero-argument function of the live dynamics
+        weights (encoder outputs held fixed), those weights, and each sample's one-step error."""
+        batch = {k: v.to(self.device) for k, v in batch.items()}
+        with torch.no_grad():
+            z0 = self.model.encode(batch["obs"][0])
+            next_z = self.model.encode(batch["obs"][1:])
+            one_step = ((self.model.next(z0, batch["action"][0]) - next_z[0]) ** 2).mean(-1)
+
+        def loss() -> Tensor:
+            return self._consistency(z0, batch, next_z, None)[0]
+
+        return loss, dict(self.model.dynamics.named_parameters()), one_step
 
     # ---- state ----------------------------------------------------------------------------
 

@@ -32,6 +32,11 @@ class EpisodeBuffer:
         """Entries stored now."""
         return self._entries
 
+    @property
+    def transitions(self) -> int:
+        """Transitions stored now (each stored episode's entries less its reset entry)."""
+        return self._entries - len(self._episodes)
+
     def add(self, episode: dict[str, Tensor]) -> None:
         missing = [k for k in KEYS if k not in episode]
         if missing:
