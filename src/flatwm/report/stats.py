@@ -1,0 +1,138 @@
+"""The paper's statistics in numpy: SEM, paired t-tests, Fisher's method, gains, and the Atari
+aggregates (human-normalised scores, IQM, stratified bootstrap CIs, probability of improvement).
+
+Every random draw comes from an explicit ``numpy.random.Generator``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+
+import numpy as np
+
+Array = np.ndarray
+
+
+def sem(x: Sequence[float]) -> float:
+    """Standard error of the mean with ddof=1 (NaN for fewer than two values)."""
+    a = np.asarray(x, dtype=float)
+    return float(a.std(ddof=1) / math.sqrt(len(a))) if len(a) > 1 else math.nan
+
+
+def _t_sf(t: float, df: int) -> float:
+    """P(T > t) for Student's t with ``df`` degrees of freedom, via the regularised incomplete beta."""
+    x = df / (df + t * t)
+    tail = 0.5 * _betainc(df / 2, 0.5, x)
+    return tail if t >= 0 else 1 - tail
+
+
+def _betainc(a: float, b: float, x: float) -> float:
+    """Regularised incomplete beta I_x(a, b) by its continued fraction (Numerical Recipes' Lentz)."""
+    if x <= 0:
+        return 0.0
+    if x >= 1:
+        return 1.0
+    front = math.exp(math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log1p(-x))
+    if x > (a + 1) / (a + b + 2):
+        return 1.0 - _betainc(b, a, 1 - x)
+    tiny, c, d = 1e-300, 1.0, 1 - (a + b) * x / (a + 1)
+    d = 1 / (d if abs(d) > tiny else tiny)
+    f = d
+    for m in range(1, 500):
+        for numerator in (
+            m * (b - m) * x / ((a + 2 * m - 1) * (a + 2 * m)),
+            -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 2 * m + 1)),
+        ):
+            d = 1 + numerator * d
+            d = 1 / (d if abs(d) > tiny else tiny)
+            c = 1 + numerator / c
+            c = c if abs(c) > tiny else tiny
+            f *= c * d
+        if abs(c * d - 1) < 1e-15:
+            break
+    return front * f / a
+
+
+def paired_t_test(treated: Sequence[float], control: Sequence[float]) -> tuple[float, float]:
+    """One-tailed paired t-test of ``treated > control`` across seeds: (t, p)."""
+    a, b = np.asarray(treated, dtype=float), np.asarray(control, dtype=float)
+    if a.shape != b.shape or len(a) < 2:
+        raise ValueError(f"a paired test needs two equal-length samples of >= 2, got {len(a)} and {len(b)}")
+    d = a - b
+    sd = d.std(ddof=1)
+    if sd == 0:
+        return (math.copysign(math.inf, d.mean()) if d.mean() else math.nan), (0.0 if d.mean() > 0 else 1.0)
+    t = float(d.mean() / (sd / math.sqrt(len(d))))
+    return t, _t_sf(t, len(d) - 1)
+
+
+def fisher_combined(p_values: Sequence[float]) -> tuple[float, float]:
+    """Fisher's method: X = -2 sum log p ~ chi^2 with 2k degrees of freedom; returns (X, p)."""
+    p = np.asarray(p_values, dtype=float)
+    if len(p) == 0 or np.any((p <= 0) | (p > 1)):
+        raise ValueError(f"p-values must lie in (0, 1], got {p.tolist()}")
+    x = float(-2 * np.log(p).sum())
+    k = len(p)
+    # the chi^2 survival function with even degrees of freedom 2k has a closed form
+    half = x / 2
+    return x, float(math.exp(-half) * sum(half**i / math.factorial(i) for i in range(k)))
+
+
+def relative_gains(treated: Mapping[str, float], control: Mapping[str, float]) -> dict[str, float]:
+    """Per-task mean gain, average of per-task relative gains, and aggregated-return gain."""
+    tasks = sorted(set(treated) & set(control))
+    if not tasks:
+        raise ValueError("no task in common between the two methods")
+    per_task = {t: (treated[t] - control[t]) / abs(control[t]) for t in tasks}
+    total_t, total_c = sum(treated[t] for t in tasks), sum(control[t] for t in tasks)
+    return {
+        "average_per_task_gain": float(np.mean(list(per_task.values()))),
+        "aggregated_return_gain": (total_t - total_c) / abs(total_c),
+        **{f"gain/{t}": g for t, g in per_task.items()},
+    }
+
+
+def human_normalised(score: float | Array, random: float, human: float) -> float | Array:
+    return (np.asarray(score, dtype=float) - random) / (human - random)
+
+
+def iqm(x: Array) -> float:
+    """Interquartile mean of all values (the middle 50%, as rliable trims 25% each side)."""
+    a = np.sort(np.asarray(x, dtype=float).ravel())
+    n = len(a)
+    cut = int(math.floor(0.25 * n))
+    return float(a[cut : n - cut].mean())
+
+
+AGGREGATES: dict[str, Callable[[Array], float]] = {
+    "mean": lambda s: float(np.mean(s)),
+    "median": lambda s: float(np.median(np.mean(s, axis=0))),
+    "iqm": iqm,
+}
+
+
+def stratified_bootstrap_ci(
+    scores: Array, aggregate: Callable[[Array], float], rng: np.random.Generator, reps: int = 2000, alpha: float = 0.05
+) -> tuple[float, float, float]:
+    """``scores`` (runs, tasks): the point estimate and a percentile CI from resampling runs
+    with replacement within each task (rliable's stratified bootstrap)."""
+    s = np.asarray(scores, dtype=float)
+    runs, tasks = s.shape
+    stats = np.empty(reps)
+    cols = np.arange(tasks)
+    for i in range(reps):
+        idx = rng.integers(0, runs, size=(runs, tasks))
+        stats[i] = aggregate(s[idx, cols])
+    lo, hi = np.quantile(stats, [alpha / 2, 1 - alpha / 2])
+    return aggregate(s), float(lo), float(hi)
+
+
+def probability_of_improvement(x: Array, y: Array) -> float:
+    """P(X > Y) averaged over tasks; ``x``, ``y`` (runs, tasks); ties count one half."""
+    a, b = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    per_task = [
+        float((a[:, t, None] > b[None, :, t]).mean() + 0.5 * (a[:, t, None] == b[None, :, t]).mean())
+        for t in range(a.shape[1])
+    ]
+    return float(np.mean(per_task))

@@ -1,0 +1,70 @@
+"""The report's statistics against scipy and hand-computed values."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from flatwm.report.stats import (
+    AGGREGATES,
+    fisher_combined,
+    human_normalised,
+    iqm,
+    paired_t_test,
+    probability_of_improvement,
+    relative_gains,
+    sem,
+    stratified_bootstrap_ci,
+)
+
+scipy_stats = pytest.importorskip("scipy.stats")
+
+
+def test_sem_uses_ddof_one() -> None:
+    assert sem([1.0, 2.0, 3.0, 6.0]) == pytest.approx(np.std([1, 2, 3, 6], ddof=1) / 2)
+    assert math.isnan(sem([4.0]))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_paired_t_test_matches_scipy(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    a, b = rng.normal(1, 1, 4), rng.normal(0.5, 1, 4)
+    t, p = paired_t_test(a, b)
+    ref = scipy_stats.ttest_rel(a, b, alternative="greater")
+    assert t == pytest.approx(ref.statistic, rel=1e-12) and p == pytest.approx(ref.pvalue, rel=1e-9)
+
+
+def test_fisher_matches_scipy_and_the_paper_table() -> None:
+    ps = [0.002, 0.002, 0.170, 0.184, 0.04]
+    x, p = fisher_combined(ps)
+    ref = scipy_stats.combine_pvalues(ps, method="fisher")
+    assert x == pytest.approx(ref.statistic, rel=1e-12) and p == pytest.approx(ref.pvalue, rel=1e-10)
+    with pytest.raises(ValueError, match="p-values must lie in"):
+        fisher_combined([0.0, 0.5])
+
+
+def test_gains_reproduce_the_papers_dmc_headline() -> None:
+    base = {"humanoid-run": 301, "humanoid-walk": 883, "dog-run": 428, "dog-walk": 887, "dog-trot": 891}
+    sam = {"humanoid-run": 484, "humanoid-walk": 901, "dog-run": 552, "dog-walk": 957, "dog-trot": 920}
+    g = relative_gains(sam, base)
+    assert round(100 * g["average_per_task_gain"], 1) == 20.6  # the paper: +20.6%
+    assert round(100 * g["aggregated_return_gain"], 1) == 12.5  # and +12.5% on aggregated returns
+
+
+def test_atari_aggregates_on_tiny_arrays() -> None:
+    assert human_normalised(7128.0, 228.0, 7128.0) == 1.0 and human_normalised(228.0, 228.0, 7128.0) == 0.0
+    assert iqm(np.array([0.0, 1, 2, 3, 4, 5, 6, 100])) == pytest.approx(3.5)  # middle four of eight
+    assert iqm(np.arange(10.0)) == pytest.approx(np.mean([2, 3, 4, 5, 6, 7]))
+    x = np.array([[1.0, 2.0], [3.0, 4.0]])
+    y = np.array([[0.0, 2.0], [2.0, 5.0]])
+    # task 0, x (1, 3) vs y (0, 2): 1>0, 1<2, 3>0, 3>2 -> 3/4; task 1, x (2, 4) vs y (2, 5): tie, <, >, < -> 1.5/4
+    assert probability_of_improvement(x, y) == pytest.approx((3 / 4 + 1.5 / 4) / 2)
+    scores = np.random.default_rng(0).normal(size=(5, 3))
+    point, lo, hi = stratified_bootstrap_ci(scores, AGGREGATES["iqm"], np.random.default_rng(1), reps=500)
+    assert lo <= point <= hi and point == pytest.approx(iqm(scores))
+    again = stratified_bootstrap_ci(scores, AGGREGATES["iqm"], np.random.default_rng(1), reps=500)
+    assert again == (point, lo, hi)
+    constant = np.ones((4, 2))
+    assert stratified_bootstrap_ci(constant, AGGREGATES["mean"], np.random.default_rng(2), reps=50) == (1.0, 1.0, 1.0)
