@@ -68,3 +68,16 @@ def test_shipped_specs_expand(tmp_path: Path) -> None:
     assert specs, "the repository ships sweep specs"
     for path in specs:
         assert expand(load_spec(path), tmp_path), path
+
+
+def test_cli_dry_run_lists_runs_and_refuses_bad_specs(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from flatwm.cli import main
+
+    spec = Path(__file__).resolve().parents[2] / "experiments" / "cpu-mini.yaml"
+    assert main(["sweep", str(spec), "--dry-run", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "12 runs of sweep 'cpu-mini'" in out and out.count(" new ") == 12
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: bad\ntasks: [dmc/cartpole-swingup]\nseeds: [1]\nvariants: [{name: a, overrides: {sam.mode: half}}]\n")
+    assert main(["sweep", str(bad), "--dry-run"]) == 2
+    assert "sam.mode must be one of" in capsys.readouterr().err
