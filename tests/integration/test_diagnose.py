@@ -13,29 +13,14 @@ import pytest
 
 pytest.importorskip("dm_control")
 
+from conftest import TINY_TDMPC2  # noqa: E402
+
 from flatwm.agents.tdmpc2 import TDMPC2Config  # noqa: E402
 from flatwm.config import build  # noqa: E402
 from flatwm.diagnostics.run import diagnose_run, find_runs  # noqa: E402
 from flatwm.train.run import train  # noqa: E402
 
-TINY = {
-    "task": "dmc/cartpole-swingup",
-    "model_size": 1,
-    "latent_dim": 16,
-    "mlp_dim": 32,
-    "enc_dim": 32,
-    "num_samples": 32,
-    "num_elites": 4,
-    "num_pi_trajs": 4,
-    "iterations": 1,
-    "batch_size": 16,
-    "seed_steps": 500,
-    "steps": 1000,
-    "eval_freq": 500,
-    "eval_episodes": 2,
-    "progress": False,
-    "threads": 1,
-}
+TINY = {**TINY_TDMPC2, "task": "dmc/cartpole-swingup", "eval_freq": 500, "eval_episodes": 2, "threads": 1}
 
 
 def test_diagnose_writes_the_sharpness_and_bound_of_a_run(tmp_path: Path) -> None:

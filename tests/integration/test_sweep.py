@@ -10,28 +10,14 @@ import pytest
 
 pytest.importorskip("dm_control")
 
+from conftest import TINY_TDMPC2  # noqa: E402
+
 from flatwm.agents.tdmpc2 import TDMPC2Agent  # noqa: E402
 from flatwm.experiments import expand  # noqa: E402
 from flatwm.experiments.local import execute, run_local, run_state  # noqa: E402
 from flatwm.train import checkpoint  # noqa: E402
 
-TINY = {
-    "model_size": 1,
-    "latent_dim": 16,
-    "mlp_dim": 32,
-    "enc_dim": 32,
-    "num_samples": 32,
-    "num_elites": 4,
-    "num_pi_trajs": 4,
-    "iterations": 1,
-    "batch_size": 16,
-    "seed_steps": 500,
-    "steps": 1000,
-    "eval_freq": 1000,
-    "eval_episodes": 1,
-    "checkpoint_freq": 500,
-    "progress": False,
-}
+TINY = {**TINY_TDMPC2, "eval_freq": 1000, "eval_episodes": 1, "checkpoint_freq": 500}
 SPEC = {
     "name": "tiny",
     "agent": "tdmpc2",

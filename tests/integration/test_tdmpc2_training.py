@@ -13,28 +13,19 @@ import torch
 
 pytest.importorskip("dm_control")
 
+from conftest import TINY_TDMPC2  # noqa: E402
+
 from flatwm.agents.tdmpc2 import TDMPC2Agent, TDMPC2Config  # noqa: E402
 from flatwm.config import build  # noqa: E402
 from flatwm.train import checkpoint  # noqa: E402
 from flatwm.train.run import train  # noqa: E402
 
 TINY = {
+    **TINY_TDMPC2,
     "task": "dmc/cartpole-swingup",
-    "model_size": 1,
-    "latent_dim": 16,
-    "mlp_dim": 32,
-    "enc_dim": 32,
-    "num_samples": 32,
-    "num_elites": 4,
-    "num_pi_trajs": 4,
-    "iterations": 1,
-    "batch_size": 16,
-    "seed_steps": 500,
-    "steps": 1000,
     "eval_freq": 1000,
     "eval_episodes": 1,
     "checkpoint_freq": 500,
-    "progress": False,
     "threads": 1,
 }
 CLOCK = {"elapsed_time", "steps_per_second"}

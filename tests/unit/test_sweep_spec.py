@@ -78,6 +78,8 @@ def test_cli_dry_run_lists_runs_and_refuses_bad_specs(tmp_path: Path, capsys: py
     out = capsys.readouterr().out
     assert "12 runs of sweep 'cpu-mini'" in out and out.count(" new ") == 12
     bad = tmp_path / "bad.yaml"
-    bad.write_text("name: bad\ntasks: [dmc/cartpole-swingup]\nseeds: [1]\nvariants: [{name: a, overrides: {sam.mode: half}}]\n")
+    bad.write_text(
+        "name: bad\ntasks: [dmc/cartpole-swingup]\nseeds: [1]\nvariants: [{name: a, overrides: {sam.mode: half}}]\n"
+    )
     assert main(["sweep", str(bad), "--dry-run"]) == 2
     assert "sam.mode must be one of" in capsys.readouterr().err
