@@ -8,6 +8,8 @@ from contextlib import contextmanager
 import torch
 from torch import Tensor, nn
 
+from flatwm.optim.sam import global_norm
+
 ParamsLike = nn.Module | Mapping[str, Tensor] | Iterable[Tensor]
 LossFn = Callable[[], Tensor]
 
@@ -51,7 +53,7 @@ def unflatten(flat: Tensor, like: Sequence[Tensor]) -> list[Tensor]:
 
 
 def norm(tensors: Sequence[Tensor]) -> float:
-    return float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(t.double()) for t in tensors])))
+    return float(global_norm([t.double() for t in tensors]))
 
 
 def generator(seed: int) -> torch.Generator:

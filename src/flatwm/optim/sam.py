@@ -34,6 +34,12 @@ def _check_radius(rho: float, eta: float) -> None:
         raise ValueError(f"ASAM offset eta must be a finite number >= 0, got {eta!r}")
 
 
+def global_norm(tensors: Sequence[Tensor]) -> Tensor:
+    """The 2-norm of all the tensors together, as one flat vector (on the first one's device)."""
+    device = tensors[0].device
+    return torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(t).to(device) for t in tensors]))
+
+
 def perturbation(
     params: Sequence[Tensor],
     grads: Sequence[Tensor],
@@ -58,9 +64,7 @@ def perturbation(
         else:
             trust = None
             scaled = [g.detach() for g in grads]
-        device = scaled[0].device
-        norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(s).to(device) for s in scaled]))
-        scale = rho / (norm + EPS)
+        scale = rho / (global_norm(scaled) + EPS)
         if trust is None:
             return [s * scale.to(s) for s in scaled]
         return [t * s * scale.to(s) for t, s in zip(trust, scaled)]
@@ -298,11 +302,7 @@ def perturbation_stats(
 ) -> dict[str, float]:
     """What to log about one SAM step: ``||e||``, each target term at ``w + e``, and the rise."""
     with torch.no_grad():
-        stats = {
-            "sam/perturbation_norm": float(
-                torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(v) for v in e.values()]))
-            )
-        }
+        stats = {"sam/perturbation_norm": float(global_norm(list(e.values())))}
         rise = 0.0
         for k in before:
             stats[f"sam/{k}_perturbed"] = float(after[k].detach())
