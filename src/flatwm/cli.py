@@ -173,6 +173,30 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from flatwm.report.load import load_runs
+    from flatwm.report.plots import learning_curves
+    from flatwm.report.tables import comparisons, markdown, returns_table
+
+    records = load_runs([Path(p) for p in args.runs])
+    cells = returns_table(records, args.step)
+    comp = comparisons(cells, args.treated, args.control)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    text = f"# flatwm report\n\n{len(records)} runs from {', '.join(args.runs)}.\n\n" + markdown(
+        cells, comp, args.treated, args.control
+    )
+    try:
+        figure = learning_curves(records, out / "learning_curves.png")
+        text += f"\n![learning curves]({figure.name})\n"
+    except ImportError:
+        text += "\n(no figures: matplotlib is not installed; pip install 'flatwm[report]')\n"
+    (out / "report.md").write_text(text)
+    print(text)
+    print(f"wrote {out / 'report.md'}")
+    return 0
+
+
 COMMANDS = {
     "train": (cmd_train, "train an agent: flatwm train agent=tdmpc2 task=dmc/dog-run [key=value ...]"),
     "eval": (cmd_eval, "evaluate a checkpoint: flatwm eval checkpoint=PATH [eval_episodes=N seed=S]"),
@@ -216,6 +240,14 @@ def build_parser() -> argparse.ArgumentParser:
     diagnose.add_argument(
         "--slq", action="store_true", help="also the eigenvalue density (stochastic Lanczos quadrature) and its plot"
     )
+    report = sub.add_parser("report", help="tables and figures over run directories: flatwm report RUNS... --out DIR")
+    report.add_argument("runs", nargs="+", help="run directories, or folders of them (a sweep's)")
+    report.add_argument("--out", default="report", help="where report.md and its figures go")
+    report.add_argument(
+        "--step", type=int, default=None, help="compare at this evaluation step (default: the last common one)"
+    )
+    report.add_argument("--treated", default="tdmpc2_sam", help="the method tested for improvement")
+    report.add_argument("--control", default="tdmpc2", help="the baseline")
     for name, (_, text) in COMMANDS.items():
         p = sub.add_parser(name, help=text, description=text, add_help=False)
         p.add_argument("-h", "--help", action="store_true", help="show the keys this command takes")
@@ -229,9 +261,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    if args.command in ("sweep", "diagnose"):
+    if args.command in ("sweep", "diagnose", "report"):
+        handler = {"sweep": cmd_sweep, "diagnose": cmd_diagnose, "report": cmd_report}[args.command]
         try:
-            return cmd_sweep(args) if args.command == "sweep" else cmd_diagnose(args)
+            return handler(args)
         except (ConfigError, ValueError, KeyError, FileNotFoundError, ImportError) as err:
             print(f"flatwm {args.command}: error: {err}", file=sys.stderr)
             return 2

@@ -1,0 +1,59 @@
+"""Read run directories (from anywhere) into records a report can aggregate."""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+@dataclass
+class RunRecord:
+    run_dir: Path
+    agent: str
+    task: str
+    seed: int
+    sam: dict[str, Any]
+    evals: dict[int, float]  # step -> mean evaluation return
+    value_errors: list[dict[str, float]] = field(default_factory=list)
+
+    @property
+    def method(self) -> str:
+        """The paper's method names: ``tdmpc2`` (no SAM) and ``tdmpc2_sam``; other SAM settings
+        than the default target are named after it (``tdmpc2_sam[policy]``)."""
+        if not self.sam.get("rho"):
+            return self.agent
+        target = self.sam.get("target", "dynamics")
+        return f"{self.agent}_sam" + ("" if target == "dynamics" else f"[{target}]")
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    if not path.exists():
+        return []
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def find_run_dirs(paths: list[Path]) -> list[Path]:
+    found: list[Path] = []
+    for p in paths:
+        if not p.exists():
+            raise FileNotFoundError(f"no such run directory or folder: {p}")
+        found += [p] if (p / "config.json").exists() else sorted(c.parent for c in p.rglob("config.json"))
+    if not found:
+        raise FileNotFoundError(f"no run directories (with config.json) in {[str(p) for p in paths]}")
+    return sorted(set(found))
+
+
+def load_runs(paths: list[Path]) -> list[RunRecord]:
+    records = []
+    for run_dir in find_run_dirs(paths):
+        cfg = json.loads((run_dir / "config.json").read_text())
+        evals = {int(r["step"]): float(r["episode_reward"]) for r in _rows(run_dir / "eval.csv")}
+        values = [{k: float(v) for k, v in r.items()} for r in _rows(run_dir / "value_error.csv")]
+        records.append(
+            RunRecord(run_dir, cfg["agent"], cfg["task"], int(cfg["seed"]), dict(cfg.get("sam", {})), evals, values)
+        )
+    return records
