@@ -174,6 +174,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    from flatwm.report.html import to_html
     from flatwm.report.load import load_runs
     from flatwm.report.plots import learning_curves
     from flatwm.report.tables import comparisons, markdown, returns_table
@@ -192,8 +193,9 @@ def cmd_report(args: argparse.Namespace) -> int:
     except ImportError:
         text += "\n(no figures: matplotlib is not installed; pip install 'flatwm[report]')\n"
     (out / "report.md").write_text(text)
+    (out / "index.html").write_text(to_html(text))
     print(text)
-    print(f"wrote {out / 'report.md'}")
+    print(f"wrote {out / 'report.md'} and {out / 'index.html'}")
     return 0
 
 

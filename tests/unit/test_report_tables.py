@@ -75,4 +75,7 @@ def test_report_command_writes_markdown_and_figure(tmp_path: Path) -> None:
     text = (tmp_path / "out" / "report.md").read_text()
     assert "| dmc/cartpole-swingup | tdmpc2_sam | 500 | 2 | 64.5 ± 1.5 | — |" in text
     assert "average per-task gain +25.2%" in text and (tmp_path / "out" / "learning_curves.png").stat().st_size > 0
+    page = (tmp_path / "out" / "index.html").read_text()
+    assert page.startswith("<!doctype html>") and '<img alt="learning curves" src="learning_curves.png">' in page
+    assert "<td>dmc/cartpole-swingup</td><td>tdmpc2_sam</td><td>500</td><td>2</td><td>64.5 ± 1.5</td>" in page
     assert main(["report", str(tmp_path / "nothing")]) == 2
