@@ -7,6 +7,7 @@ again (its traceback kept in ``failure.txt``), and a failure never stops the oth
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import multiprocessing as mp
 import os
@@ -38,7 +39,7 @@ def run_state(run_dir: Path) -> str:
     path = run_dir / checkpoint.CHECKPOINT
     if path.exists():
         try:
-            return "complete" if checkpoint.load(path)["loop"]["complete"] else "resumable"
+            return "complete" if checkpoint.load(path, mmap=True)["loop"]["complete"] else "resumable"
         except (OSError, RuntimeError, KeyError, EOFError) as err:  # a torn file: start over
             (run_dir / "failure.txt").write_text(f"unreadable checkpoint, restarting: {err}\n")
             path.unlink()
@@ -78,12 +79,6 @@ def _clear_partial(run_dir: Path) -> None:
         (run_dir / name).unlink(missing_ok=True)
 
 
-def _worker_init(threads: int) -> None:
-    import torch
-
-    torch.set_num_threads(max(threads, 1))
-
-
 def default_workers(threads_per_run: int) -> int:
     return max(1, (os.cpu_count() or 1) // max(threads_per_run, 1))
 
@@ -97,18 +92,12 @@ def run_local(
 ) -> list[Outcome]:
     """Run everything not complete yet; ``report(outcome, done, total)`` after each run."""
     runs = list(runs)
-    todo = [r for r in runs if run_state(r.run_dir) != "complete"]
-    outcomes = [Outcome(r, "skipped") for r in runs if r not in todo]
+    todo, outcomes = split_done(runs, report)
     total = len(runs)
-    for o in outcomes:
-        if report:
-            report(o, len(outcomes), total)
     if not todo:
         return outcomes
     ctx = mp.get_context("spawn")  # a fresh interpreter per worker: no shared torch or env state
-    with ProcessPoolExecutor(
-        max_workers=workers, mp_context=ctx, initializer=_worker_init, initargs=(threads_per_run,)
-    ) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
         pending: dict[Future, Run] = {pool.submit(execute, with_threads(r, threads_per_run), retries): r for r in todo}
         while pending:
             finished, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -125,12 +114,21 @@ def run_local(
     return outcomes
 
 
+def split_done(runs: list[Run], report: Callable[[Outcome, int, int], None] | None) -> tuple[list[Run], list[Outcome]]:
+    """The runs still to do, and a ``skipped`` outcome (reported) for each complete one."""
+    todo = [r for r in runs if run_state(r.run_dir) != "complete"]
+    skipped = [Outcome(r, "skipped") for r in runs if r not in todo]
+    for i, o in enumerate(skipped):
+        if report:
+            report(o, i + 1, len(runs))
+    return todo, skipped
+
+
 def with_threads(run: Run, threads: int) -> Run:
+    """The run with its torch thread count set (train() applies it), unless the spec set one."""
     if "threads" in run.overrides:
         return run
-    return Run(
-        run.id, run.spec, run.task, run.seed, run.variant, run.grid, {**run.overrides, "threads": threads}, run.run_dir
-    )
+    return dataclasses.replace(run, overrides={**run.overrides, "threads": threads})
 
 
 def write_summary(runs: list[Run], outcomes: list[Outcome]) -> None:

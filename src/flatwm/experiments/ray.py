@@ -11,15 +11,8 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Iterable
 
-from flatwm.experiments.local import Outcome, execute, run_state, with_threads, write_summary
+from flatwm.experiments.local import Outcome, execute, split_done, with_threads, write_summary
 from flatwm.experiments.spec import Run
-
-
-def _execute(run: Run, retries: int, threads: int) -> Outcome:
-    import torch
-
-    torch.set_num_threads(max(threads, 1))
-    return execute(run, retries)
 
 
 def run_ray(
@@ -35,11 +28,7 @@ def run_ray(
     except ImportError as err:
         raise ImportError("--engine ray needs Ray: pip install 'flatwm[cluster]'") from err
     runs = list(runs)
-    todo = [r for r in runs if run_state(r.run_dir) != "complete"]
-    outcomes = [Outcome(r, "skipped") for r in runs if r not in todo]
-    for o in outcomes:
-        if report:
-            report(o, len(outcomes), len(runs))
+    todo, outcomes = split_done(runs, report)
     if todo:
         started = not ray.is_initialized()
         if started:
@@ -48,8 +37,8 @@ def run_ray(
             else:
                 ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
         try:
-            task = ray.remote(num_cpus=threads_per_run, num_gpus=gpus_per_run, max_retries=0)(_execute)
-            pending = {task.remote(with_threads(r, threads_per_run), retries, threads_per_run): r for r in todo}
+            task = ray.remote(num_cpus=threads_per_run, num_gpus=gpus_per_run, max_retries=0)(execute)
+            pending = {task.remote(with_threads(r, threads_per_run), retries): r for r in todo}
             while pending:
                 done, _ = ray.wait(list(pending), num_returns=1)
                 run = pending.pop(done[0])

@@ -20,8 +20,10 @@ def save(path: Path, state: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def load(path: Path) -> dict[str, Any]:
+def load(path: Path, mmap: bool = False) -> dict[str, Any]:
+    """The checkpoint's contents; ``mmap=True`` maps tensors instead of reading them, for a cheap
+    look at the counters of a checkpoint that holds a large replay buffer."""
     if not path.exists():
         raise FileNotFoundError(f"no checkpoint at {path}")
     # our own files hold numpy RNG states and plain Python objects besides tensors
-    return torch.load(path, map_location="cpu", weights_only=False)
+    return torch.load(path, map_location="cpu", weights_only=False, mmap=mmap)
