@@ -48,15 +48,11 @@ def cmd_train(overrides: Sequence[str]) -> int:
 
 
 def cmd_eval(overrides: Sequence[str]) -> int:
-    import torch
-
     from flatwm.agents import agent_module
     from flatwm.config import from_dict
-    from flatwm.envs import make
     from flatwm.train import checkpoint
     from flatwm.train.loop import evaluate
-    from flatwm.train.run import resolve_device
-    from flatwm.train.seeding import set_seed
+    from flatwm.train.run import setup
 
     values = parse_overrides(overrides)
     if "checkpoint" not in values:
@@ -72,12 +68,7 @@ def cmd_eval(overrides: Sequence[str]) -> int:
         raise ConfigError(f"flatwm eval accepts {sorted(allowed)} besides checkpoint=, got {sorted(bad)}")
     saved.update(values)
     cfg = from_dict(module.Config, saved)
-    device = resolve_device(cfg.device)
-    if cfg.threads > 0:
-        torch.set_num_threads(cfg.threads)
-    set_seed(cfg.seed)
-    env = make(cfg.task, cfg.seed)
-    agent = module.make_agent(cfg, env, device)
+    env, agent, _ = setup(cfg)
     agent.load_state_dict(state["agent"])
     summary, values_rows = evaluate(agent, env, cfg.eval_episodes, agent.discount)
     env.close()

@@ -31,8 +31,8 @@ from flatwm.config import from_dict
 from flatwm.diagnostics.density import density, hessian_spectrum_slq
 from flatwm.diagnostics.hessian import hessian_top_eigenvalues
 from flatwm.diagnostics.sharpness import first_order_sharpness
-from flatwm.envs import make
 from flatwm.train import checkpoint
+from flatwm.train.run import setup
 
 OUTPUT = "diagnostics.json"
 
@@ -77,8 +77,7 @@ def diagnose_run(
     saved = dict(state["config"])
     module = agent_module(saved["agent"])
     cfg = from_dict(module.Config, {**saved, "device": "cpu"})
-    env = make(cfg.task, cfg.seed)
-    agent = module.make_agent(cfg, env, torch.device("cpu"))
+    env, agent, _ = setup(cfg)
     env.close()
     agent.load_state_dict(state["agent"])
     agent.model.eval()

@@ -26,6 +26,16 @@ def resolve_device(name: str) -> torch.device:
     return device
 
 
+def setup(cfg: Any) -> tuple[Any, Any, torch.device]:
+    """Device, threads and seeds from ``cfg``, then its environment and a fresh agent."""
+    device = resolve_device(cfg.device)
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    set_seed(cfg.seed)
+    env = make(cfg.task, cfg.seed)
+    return env, agent_module(cfg.agent).make_agent(cfg, env, device), device
+
+
 def default_run_dir(cfg: Any) -> Path:
     return Path("runs") / cfg.agent / cfg.task / str(cfg.seed) / cfg.exp_name
 
@@ -44,15 +54,9 @@ def train(cfg: Any) -> Path:
         )
     if cfg.resume and not (run_dir / checkpoint.CHECKPOINT).exists():
         raise FileNotFoundError(f"resume=true but {run_dir / checkpoint.CHECKPOINT} does not exist")
-    device = resolve_device(cfg.device)
-    if cfg.threads > 0:
-        torch.set_num_threads(cfg.threads)
-    set_seed(cfg.seed)
-    env = make(cfg.task, cfg.seed)
-    module = agent_module(cfg.agent)
-    agent = module.make_agent(cfg, env, device)
+    env, agent, device = setup(cfg)
     if not cfg.resume:
-        write_run_files(run_dir, cfg, device, {"description": module.describe(cfg, env, agent)})
+        write_run_files(run_dir, cfg, device, {"description": agent_module(cfg.agent).describe(cfg, env, agent)})
     trainer = Trainer(cfg, env, agent, run_dir, device)
     if cfg.resume:
         trainer.restore()
