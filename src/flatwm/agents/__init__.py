@@ -1,5 +1,6 @@
-"""Agents by name. Each module offers ``Config`` (its dataclass), ``make_agent(cfg, env, device)``
-and ``describe(cfg, env)``; modules are imported only when asked for."""
+"""Agents by name. Each module offers ``Config`` (its dataclass), ``make_agent(cfg, env, device)``,
+``make_trainer(cfg, env, agent, run_dir, device)`` (its training loop) and ``describe(cfg, env)``;
+modules are imported only when asked for."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import difflib
 import importlib
 from types import ModuleType
 
-AGENTS = {"tdmpc2": "flatwm.agents.tdmpc2"}
+AGENTS = {"tdmpc2": "flatwm.agents.tdmpc2", "twister": "flatwm.agents.twister"}
 
 
 def agent_module(name: str) -> ModuleType:

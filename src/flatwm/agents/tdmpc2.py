@@ -463,6 +463,12 @@ def make_agent(cfg: TDMPC2Config, env: Any, device: torch.device) -> TDMPC2Agent
     return TDMPC2Agent(cfg, env.obs_dim, env.action_dim, env.max_episode_steps, _episodic(cfg, env.episodic), device)
 
 
+def make_trainer(cfg: TDMPC2Config, env: Any, agent: TDMPC2Agent, run_dir: Any, device: torch.device) -> Any:
+    from flatwm.train.loop import Trainer
+
+    return Trainer(cfg, env, agent, run_dir, device)
+
+
 def describe(cfg: TDMPC2Config, env: Any, agent: TDMPC2Agent | None = None) -> dict[str, Any]:
     """Shapes, derived settings and learnable-parameter counts per component (no targets)."""
     agent = agent or make_agent(cfg, env, torch.device("cpu"))

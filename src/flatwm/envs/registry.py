@@ -18,6 +18,7 @@ class Suite:
 
 SUITES: dict[str, Suite] = {
     "dmc": Suite("flatwm.envs.dmc", "dmc", "DeepMind Control Suite, e.g. dmc/dog-run"),
+    "atari": Suite("flatwm.envs.atari", "atari", "the 26 Atari-100k games as TWISTER plays them, e.g. atari/Pong"),
     "gym": Suite("flatwm.envs.gym", "gym", "any Gymnasium environment with a Box action space, e.g. gym/Pendulum-v1"),
 }
 

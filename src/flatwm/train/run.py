@@ -10,7 +10,7 @@ import torch
 from flatwm.agents import agent_module
 from flatwm.envs import make
 from flatwm.train import checkpoint
-from flatwm.train.loop import Trainer, write_run_files
+from flatwm.train.loop import write_run_files
 from flatwm.train.seeding import set_seed
 
 
@@ -55,9 +55,10 @@ def train(cfg: Any) -> Path:
     if cfg.resume and not (run_dir / checkpoint.CHECKPOINT).exists():
         raise FileNotFoundError(f"resume=true but {run_dir / checkpoint.CHECKPOINT} does not exist")
     env, agent, device = setup(cfg)
+    module = agent_module(cfg.agent)
     if not cfg.resume:
-        write_run_files(run_dir, cfg, device, {"description": agent_module(cfg.agent).describe(cfg, env, agent)})
-    trainer = Trainer(cfg, env, agent, run_dir, device)
+        write_run_files(run_dir, cfg, device, {"description": module.describe(cfg, env, agent)})
+    trainer = module.make_trainer(cfg, env, agent, run_dir, device)
     if cfg.resume:
         trainer.restore()
     try:

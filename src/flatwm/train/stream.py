@@ -1,0 +1,200 @@
+"""The online loop for agents that learn from windows of the step stream (TWISTER's schedule).
+
+Every step is appended to a :class:`StreamBuffer` as it happens. Until ``prefill`` windows can
+be sampled, actions are uniformly random; after that the agent acts (sampling) and updates
+``train_ratio`` times per environment step. At an episode boundary: evaluate if due (greedy
+episodes on the same environment, with the human-normalised score when the suite has one), log
+the finished episode. Checkpoints are taken every ``checkpoint_freq`` steps, mid-episode too
+(Atari episodes run up to 27,000 steps), and hold everything needed to continue bit for bit:
+agent (with its running attention context), replay, counters, the current observation, every
+random generator and the emulator's state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from flatwm import __version__
+from flatwm.buffers import StreamBuffer
+from flatwm.config import to_dict
+from flatwm.train import checkpoint
+from flatwm.train.logging import RunLogger
+from flatwm.train.loop import evaluate
+from flatwm.train.seeding import global_rng_state, set_global_rng_state
+
+FREE_KEYS = ("resume", "progress", "device", "threads", "enable_wandb")
+
+
+@dataclass
+class StreamState:
+    step: int = 0
+    episode: int = 0
+    eval_next: bool = False
+    next_checkpoint: int = 0
+    elapsed: float = 0.0
+    episode_return: float = 0.0
+    episode_length: int = 0
+    acting: bool = False  # whether the agent has taken over from random actions
+    done: bool = True  # at an episode boundary
+    t0: bool = True  # the next action is an episode's first
+    obs: Tensor | None = None
+    train_metrics: dict[str, float] = field(default_factory=dict)
+    complete: bool = False
+
+
+class StreamTrainer:
+    def __init__(self, cfg: Any, env: Any, agent: Any, run_dir: Path, device: torch.device) -> None:
+        self.cfg, self.env, self.agent, self.run_dir, self.device = cfg, env, agent, run_dir, device
+        capacity = max(min(cfg.buffer_size, cfg.steps + cfg.seq_len + cfg.prefill), cfg.seq_len)
+        self.buffer = StreamBuffer(capacity, cfg.seq_len, tuple(env.obs_shape), env.action_dim)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.state = StreamState(next_checkpoint=cfg.checkpoint_freq)
+        wandb = None
+        if cfg.enable_wandb:
+            wandb = {
+                "project": cfg.wandb_project,
+                "entity": cfg.wandb_entity,
+                "name": run_dir.name,
+                "config": to_dict(cfg),
+            }
+        self.logger = RunLogger(run_dir, wandb, resume=cfg.resume)
+        self._started = time.perf_counter()
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.run_dir / checkpoint.CHECKPOINT
+
+    def _elapsed(self) -> float:
+        return self.state.elapsed + time.perf_counter() - self._started
+
+    def save(self) -> None:
+        loop = dataclasses.asdict(self.state)
+        loop["elapsed"] = self._elapsed()
+        checkpoint.save(
+            self.checkpoint_path,
+            {
+                "flatwm": __version__,
+                "config": to_dict(self.cfg),
+                "agent": self.agent.state_dict(),
+                "buffer": self.buffer.state_dict() if self.cfg.save_buffer else None,
+                "loop": loop,
+                "rng": {
+                    "global": global_rng_state(),
+                    "loop": self.rng.bit_generator.state,
+                    "env": self.env.rng_state(),
+                },
+                "logs": self.logger.counts(),
+            },
+        )
+
+    def restore(self) -> None:
+        state = checkpoint.load(self.checkpoint_path)
+        saved, ours = state["config"], to_dict(self.cfg)
+        changed = {k: (saved.get(k), v) for k, v in ours.items() if k not in FREE_KEYS and saved.get(k) != v}
+        if changed:
+            raise ValueError(f"resume=true with a config that differs from the checkpoint's: {changed} (saved, given)")
+        if state["buffer"] is None and not state["loop"]["complete"]:
+            raise ValueError(
+                f"{self.checkpoint_path} holds no replay buffer (save_buffer=false): it cannot be resumed exactly"
+            )
+        self.agent.load_state_dict(state["agent"])
+        if state["buffer"] is not None:
+            self.buffer.load_state_dict(state["buffer"])
+        self.state = StreamState(**state["loop"])
+        set_global_rng_state(state["rng"]["global"])
+        self.rng.bit_generator.state = state["rng"]["loop"]
+        self.env.set_rng_state(state["rng"]["env"])
+        self.logger.truncate(state["logs"])
+
+    def _common(self) -> dict[str, float]:
+        elapsed = self._elapsed()
+        s = self.state
+        return {
+            "step": s.step,
+            "episode": s.episode,
+            "elapsed_time": elapsed,
+            "steps_per_second": s.step / max(elapsed, 1e-9),
+        }
+
+    def _evaluate(self, bar: Any) -> None:
+        summary, values = evaluate(self.agent, self.env, self.cfg.eval_episodes, self.agent.discount)
+        if hasattr(self.env, "human_normalised"):
+            summary["episode_hns"] = self.env.human_normalised(summary["episode_reward"])
+        self.logger.log("eval", {**self._common(), **summary, "seed": self.cfg.seed})
+        for row in values:
+            self.logger.log("value_error", {"step": self.state.step, **row})
+        bar.write(
+            f"eval  step {self.state.step:>8d}  return {summary['episode_reward']:9.2f}  |V - V-hat| {summary['value_abs_error']:8.2f}"
+        )
+
+    def train(self) -> StreamState:
+        cfg, s, env = self.cfg, self.state, self.env
+        if s.complete:
+            return s
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.steps, initial=s.step, disable=not cfg.progress, unit="step", dynamic_ncols=True)
+        no_action = torch.zeros(env.action_dim)
+        try:
+            while True:
+                if cfg.checkpoint_freq > 0 and 0 < s.next_checkpoint <= s.step:
+                    while s.next_checkpoint <= s.step:
+                        s.next_checkpoint += cfg.checkpoint_freq
+                    self.save()
+                if s.done:
+                    if s.eval_next or s.step >= cfg.steps:
+                        self._evaluate(bar)
+                        s.eval_next = False
+                    if s.episode_length > 0:
+                        self.logger.log(
+                            "train",
+                            {
+                                **self._common(),
+                                "episode_reward": s.episode_return,
+                                "episode_length": s.episode_length,
+                                "buffer_windows": self.buffer.windows,
+                                **s.train_metrics,
+                            },
+                        )
+                        bar.set_postfix(ret=f"{s.episode_return:.1f}", refresh=False)
+                        s.episode += 1
+                        s.episode_return, s.episode_length = 0.0, 0
+                    if s.step >= cfg.steps:
+                        break
+                    s.obs = env.reset()
+                    self.buffer.add(s.obs, no_action, 0.0, 0.0, is_first=True)
+                    s.t0, s.done = True, False
+                assert s.obs is not None
+                if self.buffer.windows >= cfg.prefill:
+                    action = self.agent.act(s.obs, t0=s.t0 or not s.acting, eval_mode=False)
+                    s.acting = True
+                else:
+                    action = env.sample_action(self.rng)
+                s.obs, reward, s.done, info = env.step(action)
+                s.t0 = False
+                self.buffer.add(s.obs, action, reward, info["terminated"], is_first=False)
+                s.episode_return += reward
+                s.episode_length += 1
+                s.step += 1
+                bar.update(1)
+                if s.step % cfg.eval_freq == 0:
+                    s.eval_next = True
+                if self.buffer.windows >= cfg.prefill:
+                    for _ in range(cfg.train_ratio):
+                        s.train_metrics = self.agent.update(self.buffer.sample(self.rng, cfg.batch_size))
+                if s.step >= cfg.steps:
+                    s.done = True  # the run ends mid-episode: log that episode as it stands
+            s.complete = True
+            self.save()
+        finally:
+            bar.close()
+            self.logger.close()
+        return s
