@@ -237,6 +237,8 @@ class TSSM(nn.Module):
         h, cache = self.transformer(x, is_first[:, None], cache)
         return h[:, 0], self.prior_logp(h[:, 0]), cache.last(self.d.context)
 
+    forward = observe  # so that functional_call(tssm, params, ...) observes
+
 
 class ContrastiveHead(nn.Module):
     """Two ELU MLPs: the model state (plus the next ``k`` actions) and a posterior embedding."""
@@ -386,6 +388,7 @@ class TwisterWorldModel(nn.Module):
         terms["cpc"] = cpc
         aux = {
             "z": z.detach(),
+            "z_live": z,  # with its graph: a SAM pass on the TSSM still trains the encoder through it
             "h": h.detach(),
             "keys": cache,
             "post_logp": post_logp.detach(),

@@ -1,0 +1,122 @@
+"""TWISTER trained for real on ALE Pong at tiny sizes: SAM off and on, run files, a killed run
+resumed to the same result, and the CLI."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+pytest.importorskip("ale_py")
+
+from flatwm.agents.twister import TwisterAgent, TwisterConfig  # noqa: E402
+from flatwm.config import build  # noqa: E402
+from flatwm.train import checkpoint  # noqa: E402
+from flatwm.train.run import train  # noqa: E402
+
+TINY = {
+    "agent": "twister",
+    "task": "atari/Pong",
+    "preset": "tiny",
+    "batch_size": 4,
+    "seq_len": 16,
+    "horizon": 5,
+    "cnn": 4,
+    "hidden": 64,
+    "blocks": 1,
+    "cpc_steps": 4,
+    "prefill": 20,
+    "steps": 200,
+    "eval_freq": 200,
+    "eval_episodes": 1,
+    "checkpoint_freq": 0,
+    "progress": False,
+    "threads": 1,
+}
+CLOCK = {"elapsed_time", "steps_per_second"}
+
+
+def config(run_dir: Path, **overrides: object) -> TwisterConfig:
+    return build(TwisterConfig, {**TINY, "run_dir": str(run_dir), **overrides})
+
+
+def rows(path: Path) -> list[dict[str, str]]:
+    with path.open() as f:
+        return [{k: v for k, v in r.items() if k not in CLOCK} for r in csv.DictReader(f)]
+
+
+@pytest.mark.parametrize("rho", [0.0, 1e-3])
+def test_tiny_twister_trains_on_pong_with_sam_off_and_on(tmp_path: Path, rho: float) -> None:
+    run_dir = train(config(tmp_path / "run", **{"sam.rho": rho}))
+    for name in ("config.json", "meta.json", "eval.csv", "train.csv", "value_error.csv", checkpoint.CHECKPOINT):
+        assert (run_dir / name).exists(), name
+    meta = json.loads((run_dir / "meta.json").read_text())
+    assert meta["description"]["parameters"]["world_model"] > 0
+    (ev,) = rows(run_dir / "eval.csv")
+    assert ev["step"] == "200" and -21 <= float(ev["episode_reward"]) <= 21
+    assert float(ev["episode_hns"]) == pytest.approx((float(ev["episode_reward"]) + 20.7) / 35.3)
+    last = rows(run_dir / "train.csv")[-1]
+    for key in (
+        "image_loss",
+        "kl_dynamics_loss",
+        "reward_loss",
+        "cont_loss",
+        "cpc_loss",
+        "cpc_acc_0",
+        "actor_loss",
+        "critic_loss",
+    ):
+        assert math.isfinite(float(last[key])), key
+    assert ("sam/sharpness" in last) == (rho > 0)
+    (v,) = rows(run_dir / "value_error.csv")
+    assert float(v["abs_error"]) == pytest.approx(abs(float(v["v_hat"]) - float(v["v_mc"])))
+
+
+def test_killed_run_resumes_to_the_same_result(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    settings = {"steps": 160, "checkpoint_freq": 100, "eval_freq": 160}
+    whole = train(config(tmp_path / "whole", **settings))
+
+    calls = {"n": 0}
+    original = TwisterAgent.update
+
+    def dies(self: TwisterAgent, batch: dict) -> dict:
+        calls["n"] += 1
+        if calls["n"] == 110:  # after the mid-episode checkpoint at step 100
+            raise KeyboardInterrupt("killed")
+        return original(self, batch)
+
+    monkeypatch.setattr(TwisterAgent, "update", dies)
+    with pytest.raises(KeyboardInterrupt):
+        train(config(tmp_path / "cut", **settings))
+    monkeypatch.setattr(TwisterAgent, "update", original)
+    cut = tmp_path / "cut"
+    assert checkpoint.load(cut / checkpoint.CHECKPOINT)["loop"]["step"] == 100
+    train(config(cut, resume=True, **settings))
+    for name in ("eval.csv", "value_error.csv", "train.csv"):
+        assert rows(cut / name) == rows(whole / name), name
+    wa = checkpoint.load(whole / checkpoint.CHECKPOINT)["agent"]
+    wb = checkpoint.load(cut / checkpoint.CHECKPOINT)["agent"]
+    for part in ("model", "actor", "critic", "slow_critic"):
+        assert all(torch.equal(wa[part][k], wb[part][k]) for k in wa[part]), part
+    with pytest.raises(ValueError, match="differs from the checkpoint"):
+        train(config(cut, resume=True, **{**settings, "model_lr": 1e-3}))
+
+
+def test_cli_describes_the_published_agent_and_refuses_bad_input(tmp_path: Path) -> None:
+    def flatwm(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "flatwm", *args], capture_output=True, text=True, timeout=600)
+
+    out = flatwm("describe", "agent=twister", "task=atari/Pong")
+    assert out.returncode == 0, out.stderr
+    counts = json.loads(out.stdout)["parameters"]
+    assert counts["world_model"] == 41_299_075 and counts["actor"] == 1_053_702 and counts["critic"] == 1_181_439
+    bad = flatwm("train", "agent=twister", "task=dmc/cartpole-swingup", "preset=tiny", f"run_dir={tmp_path / 'x'}")
+    assert bad.returncode != 0 and "atari/<Game>" in bad.stderr
+    bad = flatwm("train", "agent=twister", "preset=small")
+    assert bad.returncode != 0 and "preset must be one of" in bad.stderr
