@@ -34,6 +34,7 @@ test-slow: setup
 bench: setup
 	$(BIN)/python benchmarks/sam_overhead.py
 	$(BIN)/python benchmarks/tdmpc2.py
+	$(BIN)/python benchmarks/twister.py
 
 demo: setup
 	$(BIN)/python examples/demo.py

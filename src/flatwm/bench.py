@@ -1,4 +1,11 @@
-"""Speed of the TD-MPC2 agent on CPU (or any device): time per update and per act().
+"""Speed of the agents on CPU (or any device): time per update and per act().
+
+TWISTER (:func:`bench_twister`): per preset, SAM off, on the world model and on the TSSM alone,
+from one initialisation, interleaved; each update is also split into its world-model and
+actor-critic parts. The replay holds random frames of the game's shapes (speed does not depend
+on the pixels).
+
+TD-MPC2 (:func:`bench_tdmpc2`):
 
 Three agents from one initialisation — SAM off, ``sam.mode=term`` and ``sam.mode=full``, SAM on
 the dynamics — are timed interleaved in one process (the machine is shared and noisy): medians
@@ -24,6 +31,7 @@ import flatwm
 from flatwm.agents.tdmpc2 import TDMPC2Agent, TDMPC2Config
 from flatwm.buffers import EpisodeBuffer
 from flatwm.config import build
+from flatwm.train.allocator import keep_freed_memory
 
 SHAPES = {"dmc/dog-run": (223, 38), "dmc/cartpole-swingup": (5, 1)}
 EPISODE = 500
@@ -87,6 +95,8 @@ def bench_tdmpc2(
 ) -> dict[str, Any]:
     if threads > 0:
         torch.set_num_threads(threads)
+    if torch.device(device).type == "cpu":
+        keep_freed_memory()  # as training does
     obs_dim, act_dim = _shapes(task)
     dev = torch.device(device)
     base_cfg = build(
@@ -134,3 +144,88 @@ def bench_tdmpc2(
         "term_over_off": timed["update_term"]["median_s"] / off,
         "full_over_off": timed["update_full"]["median_s"] / off,
     }
+
+
+def bench_twister(
+    task: str = "atari/Pong",
+    presets: tuple[str, ...] = ("tiny", "paper"),
+    repeats: int = 5,
+    warmup: int = 1,
+    threads: int = 2,
+    device: str = "cpu",
+    rho: float = 1e-3,
+) -> dict[str, Any]:
+    from flatwm.agents.twister import TwisterAgent, TwisterConfig
+    from flatwm.buffers import StreamBuffer
+
+    if threads > 0:
+        torch.set_num_threads(threads)
+    dev = torch.device(device)
+    if dev.type == "cpu":
+        keep_freed_memory()  # as training does
+    num_actions, obs_shape = 6, (3, 64, 64)
+    try:
+        from flatwm.envs import make
+
+        env = make(task, 0)
+        num_actions, obs_shape = env.action_dim, tuple(env.obs_shape)
+        env.close()
+    except ImportError:
+        pass
+    out: dict[str, Any] = {
+        "benchmark": "twister",
+        "flatwm": flatwm.__version__,
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "device": str(dev),
+        "threads": torch.get_num_threads(),
+        "task": task,
+        "sam_rho": rho,
+        "repeats": repeats,
+        "warmup": warmup,
+        "presets": {},
+    }
+    for preset in presets:
+        base = build(TwisterConfig, {"task": task, "preset": preset, "sam.rho": 0.0})
+        torch.manual_seed(0)
+        plain = TwisterAgent(base, obs_shape, num_actions, dev)
+        agents = {"off": plain}
+        for target in ("world_model", "dynamics"):
+            cfg = copy.deepcopy(base)
+            cfg.sam.rho, cfg.sam.target = rho, target
+            agent = TwisterAgent(cfg, obs_shape, num_actions, dev)
+            agent.load_state_dict(copy.deepcopy(plain.state_dict()))
+            agents[f"sam_{target}"] = agent
+        g = np.random.default_rng(0)
+        buffer = StreamBuffer(4 * base.seq_len, base.seq_len, obs_shape, num_actions)
+        for i in range(4 * base.seq_len):
+            action = torch.nn.functional.one_hot(torch.tensor(int(g.integers(num_actions))), num_actions).float()
+            frame = torch.from_numpy(g.integers(0, 256, obs_shape, dtype=np.uint8))
+            buffer.add(frame, action, float(g.integers(2)), 0.0, is_first=i % 100 == 0)
+        parts: dict[str, dict[str, list[float]]] = {k: {"world_model": [], "actor_critic": []} for k in agents}
+
+        def run(name: str, agent: TwisterAgent) -> None:
+            info = agent.update(buffer.sample(g, base.batch_size))
+            parts[name]["world_model"].append(info["time/world_model_s"])
+            parts[name]["actor_critic"].append(info["time/actor_critic_s"])
+
+        cases: dict[str, Callable[[], Any]] = {f"update_{k}": (lambda k=k, a=a: run(k, a)) for k, a in agents.items()}
+        frame = torch.from_numpy(g.integers(0, 256, obs_shape, dtype=np.uint8))
+        plain.act(frame, t0=True, eval_mode=False)
+        cases["act"] = lambda: plain.act(frame, t0=False, eval_mode=False)
+        timed = time_interleaved(cases, repeats, warmup)
+        split = {k: {part: statistics.median(v[warmup:]) for part, v in p.items()} for k, p in parts.items()}
+        off = timed["update_off"]["median_s"]
+        out["presets"][preset] = {
+            "parameters": plain.parameter_counts(),
+            "batch_size": base.batch_size,
+            "seq_len": base.seq_len,
+            "timings": timed,
+            "parts_median_s": split,
+            "sam_world_model_over_off": timed["update_sam_world_model"]["median_s"] / off,
+            "sam_dynamics_over_off": timed["update_sam_dynamics"]["median_s"] / off,
+            "sam_world_model_part_over_off": split["sam_world_model"]["world_model"] / split["off"]["world_model"],
+            "sam_dynamics_part_over_off": split["sam_dynamics"]["world_model"] / split["off"]["world_model"],
+        }
+    return out

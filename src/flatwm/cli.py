@@ -93,20 +93,27 @@ def cmd_describe(overrides: Sequence[str]) -> int:
     return 0
 
 
+BENCH_KEYS = {
+    "tdmpc2": {"task", "model_size", "batch_size", "repeats", "warmup", "threads", "device", "rho", "compile"},
+    "twister": {"task", "presets", "repeats", "warmup", "threads", "device", "rho"},
+}
+
+
 def cmd_bench(overrides: Sequence[str]) -> int:
-    from flatwm.bench import bench_tdmpc2
+    from flatwm import bench
 
     args = list(overrides)
     what = args.pop(0) if args and "=" not in args[0] else "tdmpc2"
-    if what != "tdmpc2":
-        raise ConfigError(f"flatwm bench knows 'tdmpc2', got {what!r}")
+    if what not in BENCH_KEYS:
+        raise ConfigError(f"flatwm bench knows {sorted(BENCH_KEYS)}, got {what!r}")
     values = parse_overrides(args)
     out = values.pop("out", None)
-    allowed = {"task", "model_size", "batch_size", "repeats", "warmup", "threads", "device", "rho", "compile"}
-    bad = set(values) - allowed
+    bad = set(values) - BENCH_KEYS[what]
     if bad:
-        raise ConfigError(f"flatwm bench takes {sorted(allowed)} and out=PATH, got {sorted(bad)}")
-    result = bench_tdmpc2(**values)
+        raise ConfigError(f"flatwm bench {what} takes {sorted(BENCH_KEYS[what])} and out=PATH, got {sorted(bad)}")
+    if "presets" in values:
+        values["presets"] = tuple(str(values["presets"]).split(","))
+    result = getattr(bench, f"bench_{what}")(**values)
     text = json.dumps(result, indent=2)
     if out:
         Path(str(out)).parent.mkdir(parents=True, exist_ok=True)
@@ -196,7 +203,8 @@ COMMANDS = {
     "describe": (cmd_describe, "print shapes and parameter counts: flatwm describe agent=tdmpc2 task=dmc/dog-run"),
     "bench": (
         cmd_bench,
-        "time TD-MPC2 updates (SAM off/term/full) and act(): flatwm bench tdmpc2 [task=dmc/dog-run repeats=20 out=PATH]",
+        "time updates (SAM off/on) and act(): flatwm bench tdmpc2 [task=dmc/dog-run repeats=20 out=PATH] | "
+        "flatwm bench twister [presets=tiny,paper repeats=5 out=PATH]",
     ),
 }
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import time
 from collections.abc import Mapping
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
@@ -429,6 +430,7 @@ class TwisterAgent:
     def update(self, batch: dict[str, Tensor]) -> dict[str, float]:
         """One TWISTER update on a replay sample (batch-major, see StreamBuffer.sample)."""
         cfg = self.cfg
+        start = time.perf_counter()
         batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
         self.model.train()
         total, terms, aux, sam_stats = self.world_model_objective(batch)
@@ -439,7 +441,9 @@ class TwisterAgent:
         info = {f"{k}_loss": float(v.detach()) for k, v in terms.items()}
         info.update({k: float(v) for k, v in aux.items() if k.startswith("cpc_acc")})
         info.update(model_loss=float(total.detach()), model_grad_norm=float(grad_norm), **sam_stats)
+        middle = time.perf_counter()  # float() above synchronised any device
         info.update(self._actor_critic(aux, batch))
+        info.update({"time/world_model_s": middle - start, "time/actor_critic_s": time.perf_counter() - middle})
         self.updates += 1
         return info
 

@@ -10,6 +10,7 @@ import torch
 from flatwm.agents import agent_module
 from flatwm.envs import make
 from flatwm.train import checkpoint
+from flatwm.train.allocator import keep_freed_memory
 from flatwm.train.loop import write_run_files
 from flatwm.train.seeding import set_seed
 
@@ -29,6 +30,8 @@ def resolve_device(name: str) -> torch.device:
 def setup(cfg: Any) -> tuple[Any, Any, torch.device]:
     """Device, threads and seeds from ``cfg``, then its environment and a fresh agent."""
     device = resolve_device(cfg.device)
+    if device.type == "cpu":
+        keep_freed_memory()
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     set_seed(cfg.seed)
