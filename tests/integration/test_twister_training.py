@@ -120,3 +120,15 @@ def test_cli_describes_the_published_agent_and_refuses_bad_input(tmp_path: Path)
     assert bad.returncode != 0 and "atari/<Game>" in bad.stderr
     bad = flatwm("train", "agent=twister", "preset=small")
     assert bad.returncode != 0 and "preset must be one of" in bad.stderr
+
+
+def test_diagnose_a_twister_run(tmp_path: Path) -> None:
+    from flatwm.diagnostics.run import OUTPUT, diagnose_run
+
+    run_dir = train(config(tmp_path / "run", steps=60, eval_freq=60))
+    result = diagnose_run(run_dir, batches=2, k=2, max_iter=15, rho=0.01)
+    assert (run_dir / OUTPUT).exists()
+    top = result["hessian_top_eigenvalues"]
+    assert len(top) == 2 and all(len(e) == 2 and e[0] >= e[1] for e in top)
+    assert result["bound"]["n"] == 61 and result["bound"]["l_hat"] > 0  # the steps in the replay, the mean KL
+    assert result["measured_value_error"] is not None

@@ -1,5 +1,6 @@
 """Agents by name. Each module offers ``Config`` (its dataclass), ``make_agent(cfg, env, device)``,
-``make_trainer(cfg, env, agent, run_dir, device)`` (its training loop) and ``describe(cfg, env)``;
+``make_trainer(cfg, env, agent, run_dir, device)`` (its training loop), ``replay(cfg, state)`` (a
+batch sampler over a checkpoint's replay) and ``describe(cfg, env)``;
 modules are imported only when asked for."""
 
 from __future__ import annotations

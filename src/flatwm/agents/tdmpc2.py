@@ -469,6 +469,15 @@ def make_trainer(cfg: TDMPC2Config, env: Any, agent: TDMPC2Agent, run_dir: Any, 
     return Trainer(cfg, env, agent, run_dir, device)
 
 
+def replay(cfg: TDMPC2Config, state: dict[str, Any]) -> tuple[Callable[[Any], dict[str, Tensor]], int]:
+    """A sampler of training batches from a checkpoint's replay, and the transitions it holds."""
+    from flatwm.buffers import EpisodeBuffer
+
+    buffer = EpisodeBuffer(state["capacity"], cfg.horizon, cfg.batch_size)
+    buffer.load_state_dict(state)
+    return buffer.sample, buffer.transitions
+
+
 def describe(cfg: TDMPC2Config, env: Any, agent: TDMPC2Agent | None = None) -> dict[str, Any]:
     """Shapes, derived settings and learnable-parameter counts per component (no targets)."""
     agent = agent or make_agent(cfg, env, torch.device("cpu"))

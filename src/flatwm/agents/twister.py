@@ -21,7 +21,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from typing import Any
@@ -44,6 +44,7 @@ from flatwm.world_models.twister import (
     TwisterWorldModel,
     categorical_kl,
     mixed_logits,
+    straight_through_mode,
     straight_through_sample,
 )
 
@@ -447,6 +448,25 @@ class TwisterAgent:
         self.updates += 1
         return info
 
+    # ---- diagnostics ----------------------------------------------------------------------
+
+    def dynamics_loss(self, batch: dict[str, Tensor]) -> tuple[Callable[[], Tensor], dict[str, Tensor], Tensor]:
+        """The dynamics KL on ``batch`` (posterior modes held fixed, no free nats, no dropout) as a
+        zero-argument function of the live TSSM weights, those weights, and each step's KL."""
+        batch = {k: v.to(self.device) for k, v in batch.items()}
+        self.model.eval()
+        with torch.no_grad():
+            post_logp = self.model.encode(batch["obs"])
+            z = straight_through_mode(post_logp).flatten(-2)
+            _, prior_logp, _ = self.model.dynamics.observe(z, batch["action"], batch["is_first"])
+            per_step = categorical_kl(post_logp, prior_logp).flatten()
+
+        def loss() -> Tensor:
+            _, prior, _ = self.model.dynamics.observe(z, batch["action"], batch["is_first"])
+            return categorical_kl(post_logp, prior).mean()
+
+        return loss, dict(self.model.dynamics.named_parameters()), per_step
+
     # ---- state ----------------------------------------------------------------------------
 
     def state_dict(self) -> dict[str, Any]:
@@ -507,6 +527,16 @@ def make_trainer(cfg: TwisterConfig, env: Any, agent: TwisterAgent, run_dir: Any
     from flatwm.train.stream import StreamTrainer
 
     return StreamTrainer(cfg, env, agent, run_dir, device)
+
+
+def replay(cfg: TwisterConfig, state: dict[str, Any]) -> tuple[Callable[[Any], dict[str, Tensor]], int]:
+    """A sampler of training batches from a checkpoint's replay, and the steps it holds."""
+    from flatwm.buffers import StreamBuffer
+
+    data = state["data"]
+    buffer = StreamBuffer(state["capacity"], cfg.seq_len, tuple(data["obs"].shape[1:]), data["action"].shape[1])
+    buffer.load_state_dict(state)
+    return (lambda rng: buffer.sample(rng, cfg.batch_size)), min(buffer.total, buffer.capacity)
 
 
 def describe(cfg: TwisterConfig, env: Any, agent: TwisterAgent | None = None) -> dict[str, Any]:

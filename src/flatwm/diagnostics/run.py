@@ -1,8 +1,9 @@
 """Diagnose a finished (or checkpointed) run: how sharp its dynamics loss is, and how far off its values are.
 
 From the run's checkpoint (which must hold its replay buffer, ``save_buffer=true``), on
-``batches`` replay mini-batches: the top Hessian eigenvalues of the dynamics (consistency) loss
-w.r.t. the dynamics weights (the paper's Table 8), the first-order sharpness R1 at radius
+``batches`` replay mini-batches: the top Hessian eigenvalues of the dynamics loss w.r.t. the
+dynamics weights (the paper's Table 8; TD-MPC2's consistency loss, TWISTER's dynamics KL on the
+TSSM), the first-order sharpness R1 at radius
 ``rho``, optionally the Hessian's eigenvalue density by stochastic Lanczos quadrature (with a
 plot when matplotlib is installed), and the computable terms of the paper's value-error bound:
 
@@ -26,7 +27,6 @@ import numpy as np
 import torch
 
 from flatwm.agents import agent_module
-from flatwm.buffers import EpisodeBuffer
 from flatwm.config import from_dict
 from flatwm.diagnostics.density import density, hessian_spectrum_slq
 from flatwm.diagnostics.hessian import hessian_top_eigenvalues
@@ -81,12 +81,11 @@ def diagnose_run(
     env.close()
     agent.load_state_dict(state["agent"])
     agent.model.eval()
-    buffer = EpisodeBuffer(state["buffer"]["capacity"], cfg.horizon, cfg.batch_size)
-    buffer.load_state_dict(state["buffer"])
+    sample, n = module.replay(cfg, state["buffer"])
     rng = np.random.default_rng(seed)
     eigen, r1, one_step, slq_nodes, slq_weights = [], [], [], [], []
     for i in range(batches):
-        loss_fn, params, errors = agent.dynamics_loss(buffer.sample(rng))
+        loss_fn, params, errors = agent.dynamics_loss(sample(rng))
         eigen.append(hessian_top_eigenvalues(loss_fn, params, k=k, max_iter=max_iter, seed=seed + i))
         r1.append(first_order_sharpness(loss_fn, params, rho, seed=seed + i))
         one_step.append(errors)
@@ -96,7 +95,6 @@ def diagnose_run(
             slq_weights.append(weights[0])
     errors = torch.cat(one_step)
     gamma = float(agent.discount)
-    n = buffer.transitions
     l_hat, m_loss, r1_mean = float(errors.mean()), float(errors.max()), float(np.mean(r1))
     generalisation = math.sqrt(m_loss / max(n, 1))
     result: dict[str, Any] = {

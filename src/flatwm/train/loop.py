@@ -145,6 +145,8 @@ def evaluate(agent: Agent, env: Env, episodes: int, discount: float) -> tuple[di
         "episode_length": float(np.mean(lengths)),
         "value_abs_error": float(np.mean([v["abs_error"] for v in values])),
     }
+    if hasattr(env, "human_normalised"):  # Atari: the human-normalised score of the mean return
+        summary["episode_hns"] = float(env.human_normalised(summary["episode_reward"]))
     return summary, values
 
 

@@ -126,8 +126,6 @@ class StreamTrainer:
 
     def _evaluate(self, bar: Any) -> None:
         summary, values = evaluate(self.agent, self.env, self.cfg.eval_episodes, self.agent.discount)
-        if hasattr(self.env, "human_normalised"):
-            summary["episode_hns"] = self.env.human_normalised(summary["episode_reward"])
         self.logger.log("eval", {**self._common(), **summary, "seed": self.cfg.seed})
         for row in values:
             self.logger.log("value_error", {"step": self.state.step, **row})
