@@ -1,12 +1,12 @@
-# The paper's Table 1: TWISTER vs TWISTER+SAM (rho 1e-3 on the world model) on the 26 Atari-100k
-# games, 100k steps (400k frames), 100 greedy evaluation episodes at the end; 5 seeds.
+# The paper's Table 1: TWISTER vs TWISTER+SAM (rho 1e-3 on the world model) on the 19 Atari-100k
+# games the paper reports, 100k steps (400k frames), 100 greedy evaluation episodes at the end, 5 seeds.
+# All 26 games are available as atari/<Game>.
 name: atari100k
 agent: twister
 tasks: [atari/Alien, atari/Amidar, atari/Assault, atari/Asterix, atari/BankHeist, atari/BattleZone,
-        atari/Boxing, atari/Breakout, atari/ChopperCommand, atari/CrazyClimber, atari/DemonAttack,
-        atari/Freeway, atari/Frostbite, atari/Gopher, atari/Hero, atari/Jamesbond, atari/Kangaroo,
-        atari/Krull, atari/KungFuMaster, atari/MsPacman, atari/Pong, atari/PrivateEye, atari/Qbert,
-        atari/RoadRunner, atari/Seaquest, atari/UpNDown]
+        atari/Boxing, atari/DemonAttack, atari/Freeway, atari/Frostbite, atari/Gopher, atari/Hero,
+        atari/Jamesbond, atari/Kangaroo, atari/MsPacman, atari/Pong, atari/RoadRunner, atari/Seaquest,
+        atari/UpNDown]
 seeds: [1, 2, 3, 4, 5]
 variants:
   - {name: twister, overrides: {sam.rho: 0.0}}

@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 import flatwm
 from flatwm.cli import main
 
@@ -48,4 +50,10 @@ def test_bench_command_writes_its_json(tmp_path: Path) -> None:
     result = json.loads(out.read_text())
     assert set(result["timings"]) == {"update_off", "update_term", "update_full", "act"}
     assert result["parameters"] == 1_198_257 and result["term_over_off"] > 0
-    assert main(["bench", "twister"]) == 2
+    assert main(["bench", "nope"]) == 2
+    pytest.importorskip("ale_py")
+    out = tmp_path / "twister.json"
+    assert main(["bench", "twister", "presets=tiny", "repeats=1", "warmup=0", f"out={out}"]) == 0
+    tiny = json.loads(out.read_text())["presets"]["tiny"]
+    assert set(tiny["timings"]) == {"update_off", "update_sam_world_model", "update_sam_dynamics", "act"}
+    assert tiny["sam_dynamics_over_off"] > 0 and tiny["parameters"]["world_model"] > 0
