@@ -39,7 +39,7 @@ TINY = {
     "progress": False,
     "threads": 1,
 }
-CLOCK = {"elapsed_time", "steps_per_second"}
+CLOCK = {"elapsed_time", "steps_per_second", "time/world_model_s", "time/actor_critic_s"}  # wall times
 
 
 def config(run_dir: Path, **overrides: object) -> TwisterConfig:

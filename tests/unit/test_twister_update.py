@@ -95,7 +95,7 @@ def test_updates_are_deterministic_and_state_round_trips() -> None:
     for _ in range(2):
         a = agent()
         torch.manual_seed(3)
-        infos.append([a.update(batch(i)) for i in range(2)])
+        infos.append([{k: v for k, v in a.update(batch(i)).items() if not k.startswith("time/")} for i in range(2)])
     assert infos[0] == infos[1]
     a, b2 = agent(), agent(**{"sam.rho": 0.0})
     torch.manual_seed(3)
