@@ -119,3 +119,13 @@ def test_acting_keeps_an_attention_context_within_an_episode() -> None:
     assert a._act_state[2].length == 1  # a new episode starts without context
     v = a.value_estimate(obs)
     assert isinstance(v, float) and a._act_state[2].length == 1  # the running context is untouched
+
+
+def test_bf16_autocast_updates_close_to_fp32() -> None:
+    infos = {}
+    for precision in ("fp32", "bf16"):
+        a = agent(precision=precision)
+        torch.manual_seed(3)
+        infos[precision] = a.update(batch(0))
+    for key in ("image_loss", "kl_dynamics_loss", "reward_loss", "cpc_loss", "critic_loss"):
+        assert infos["bf16"][key] == pytest.approx(infos["fp32"][key], rel=0.05), key

@@ -357,7 +357,8 @@ class TwisterAgent:
             return x[:, idx].flatten(0, 1)
 
         ctx = KVCache([gather(k) for k in cache.keys], [gather(v) for v in cache.values], valid.flatten(0, 1))
-        return aux["z"].flatten(0, 1), aux["h"].flatten(0, 1), ctx
+        # float32 outside the world model's autocast (bf16 runs): the actor and critic are not cast
+        return aux["z"].flatten(0, 1).float(), aux["h"].flatten(0, 1).float(), ctx
 
     @torch.no_grad()
     def imagine(self, z: Tensor, h: Tensor, cache: KVCache) -> tuple[Tensor, Tensor]:
