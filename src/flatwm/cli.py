@@ -172,19 +172,25 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    from flatwm.report.atari import atari_section
     from flatwm.report.html import to_html
     from flatwm.report.load import load_runs
     from flatwm.report.plots import learning_curves
     from flatwm.report.tables import comparisons, markdown, returns_table
 
     records = load_runs([Path(p) for p in args.runs])
+    agents = sorted({r.agent for r in records})
+    default = agents[0] if len(agents) == 1 else "tdmpc2"
+    treated = args.treated or f"{default}_sam"
+    control = args.control or default
     cells = returns_table(records, args.step)
-    comp = comparisons(cells, args.treated, args.control)
+    comp = comparisons(cells, treated, control)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     text = f"# flatwm report\n\n{len(records)} runs from {', '.join(args.runs)}.\n\n" + markdown(
-        cells, comp, args.treated, args.control
+        cells, comp, treated, control
     )
+    text += "\n" + atari_section(cells, treated, control)
     try:
         figure = learning_curves(records, out / "learning_curves.png")
         text += f"\n![learning curves]({figure.name})\n"
@@ -247,8 +253,10 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument(
         "--step", type=int, default=None, help="compare at this evaluation step (default: the last common one)"
     )
-    report.add_argument("--treated", default="tdmpc2_sam", help="the method tested for improvement")
-    report.add_argument("--control", default="tdmpc2", help="the baseline")
+    report.add_argument(
+        "--treated", default="", help="the method tested for improvement (default: <agent>_sam, e.g. tdmpc2_sam)"
+    )
+    report.add_argument("--control", default="", help="the baseline (default: the runs' agent, e.g. tdmpc2)")
     for name, (_, text) in COMMANDS.items():
         p = sub.add_parser(name, help=text, description=text, add_help=False)
         p.add_argument("-h", "--help", action="store_true", help="show the keys this command takes")

@@ -79,3 +79,45 @@ def test_report_command_writes_markdown_and_figure(tmp_path: Path) -> None:
     assert page.startswith("<!doctype html>") and '<img alt="learning curves" src="learning_curves.png">' in page
     assert "<td>dmc/cartpole-swingup</td><td>tdmpc2_sam</td><td>500</td><td>2</td><td>64.5 ± 1.5</td>" in page
     assert main(["report", str(tmp_path / "nothing")]) == 2
+
+
+def fake_twister_run(root: Path, game: str, seed: int, rho: float, score: float) -> Path:
+    run_dir = root / f"{game}-{rho}-{seed}"
+    run_dir.mkdir(parents=True)
+    sam = {"rho": rho, "target": "world_model"}
+    (run_dir / "config.json").write_text(
+        json.dumps({"agent": "twister", "task": f"atari/{game}", "seed": seed, "sam": sam})
+    )
+    (run_dir / "eval.csv").write_text(f"step,episode_reward,seed\n100000,{score},{seed}\n")
+    return run_dir
+
+
+def test_atari_section_normalises_aggregates_and_compares(tmp_path: Path) -> None:
+    import numpy as np
+
+    from flatwm.envs.atari_scores import human_normalised
+    from flatwm.report.atari import atari_section, hns_matrix
+    from flatwm.report.stats import probability_of_improvement
+
+    scores = {"Pong": ([-20.0, -10.0, 0.0], [-5.0, 5.0, 10.0]), "Boxing": ([2.0, 4.0, 6.0], [6.0, 8.0, 1.0])}
+    for game, (base, sam) in scores.items():
+        for seed in (1, 2, 3):
+            fake_twister_run(tmp_path, game, seed, 0.0, base[seed - 1])
+            fake_twister_run(tmp_path, game, seed, 1e-3, sam[seed - 1])
+    records = load_runs([tmp_path])
+    assert {r.method for r in records} == {"twister", "twister_sam"}  # world_model is TWISTER's default target
+    cells = returns_table(records)
+    games = ["Boxing", "Pong"]
+    m = hns_matrix(cells, "twister_sam", games, 3)
+    assert m[:, 1].tolist() == pytest.approx([human_normalised("Pong", s) for s in scores["Pong"][1]])
+    assert human_normalised("Pong", 14.6) == pytest.approx(1.0) and human_normalised("Boxing", 0.1) == 0.0
+    text = atari_section(cells, "twister_sam", "twister", reps=200)
+    assert "## Atari-100k" in text and "| Pong | twister_sam |" in text
+    poi = probability_of_improvement(m, hns_matrix(cells, "twister", games, 3))
+    assert f"P(twister_sam > twister) = {poi:.3f}" in text
+    # Pong: of the 9 (SAM, baseline) pairs SAM wins all but -5 against 0
+    pong = probability_of_improvement(m[:, 1:], hns_matrix(cells, "twister", games, 3)[:, 1:])
+    assert pong == pytest.approx(8 / 9)
+    mean_sam = float(np.mean(m))
+    assert f"| twister_sam | {mean_sam:.3f} [" in text
+    assert "the paper's TWISTER" in text  # Boxing and Pong are in the paper's Table 1

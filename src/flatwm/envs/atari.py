@@ -13,11 +13,7 @@ vectors of length ``action_dim`` (the argmax is taken) or integer indices.
 
 from __future__ import annotations
 
-import csv
 import pickle
-from dataclasses import dataclass
-from functools import cache
-from importlib import resources
 from typing import Any
 
 import cv2
@@ -26,35 +22,12 @@ import torch
 from ale_py.env import AtariEnv as _ALE
 from torch import Tensor
 
+from flatwm.envs.atari_scores import human_normalised, scores
+
 FRAME_SKIP = 4
 IMAGE_SIZE = 64
 NOOP_MAX = 30
 MAX_FRAMES = 108_000
-
-
-@dataclass(frozen=True)
-class GameScores:
-    game: str
-    rom: str
-    random: float
-    human: float
-
-
-@cache
-def scores() -> dict[str, GameScores]:
-    """The 26 Atari-100k games with the random and human scores used for human normalisation."""
-    text = resources.files("flatwm.envs").joinpath("data/atari100k_scores.csv").read_text()
-    rows = csv.DictReader(text.splitlines())
-    return {r["game"]: GameScores(r["game"], r["rom"], float(r["random"]), float(r["human"])) for r in rows}
-
-
-def task_names() -> list[str]:
-    return sorted(scores())
-
-
-def human_normalised(game: str, score: float) -> float:
-    s = scores()[game]
-    return (score - s.random) / (s.human - s.random)
 
 
 class AtariEnv:
@@ -170,3 +143,7 @@ class AtariEnv:
 
 def make(name: str, seed: int) -> AtariEnv:
     return AtariEnv(name, seed)
+
+
+def task_names() -> list[str]:
+    return sorted(scores())

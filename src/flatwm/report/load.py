@@ -8,6 +8,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+# each agent's default sam.target, the paper's setting for it
+DEFAULT_TARGETS = {"tdmpc2": "dynamics", "twister": "world_model"}
+
 
 @dataclass
 class RunRecord:
@@ -21,12 +24,14 @@ class RunRecord:
 
     @property
     def method(self) -> str:
-        """The paper's method names: ``tdmpc2`` (no SAM) and ``tdmpc2_sam``; other SAM settings
-        than the default target are named after it (``tdmpc2_sam[policy]``)."""
+        """The paper's method names: ``tdmpc2`` (no SAM) and ``tdmpc2_sam``, ``twister`` and
+        ``twister_sam``; SAM on another target than the agent's default is named after it
+        (``tdmpc2_sam[policy]``, ``twister_sam[dynamics]``)."""
         if not self.sam.get("rho"):
             return self.agent
-        target = self.sam.get("target", "dynamics")
-        return f"{self.agent}_sam" + ("" if target == "dynamics" else f"[{target}]")
+        default = DEFAULT_TARGETS.get(self.agent, "dynamics")
+        target = self.sam.get("target", default)
+        return f"{self.agent}_sam" + ("" if target == default else f"[{target}]")
 
 
 def _rows(path: Path) -> list[dict[str, str]]:
