@@ -176,6 +176,13 @@ def cmd_report(args: argparse.Namespace) -> int:
     from flatwm.report.html import to_html
     from flatwm.report.load import load_runs
     from flatwm.report.plots import learning_curves
+    from flatwm.report.sections import (
+        attachment_section,
+        hessian_section,
+        overhead_section,
+        radius_section,
+        value_error_section,
+    )
     from flatwm.report.tables import comparisons, markdown, returns_table
 
     records = load_runs([Path(p) for p in args.runs])
@@ -191,6 +198,15 @@ def cmd_report(args: argparse.Namespace) -> int:
         cells, comp, treated, control
     )
     text += "\n" + atari_section(cells, treated, control)
+    for section in (
+        radius_section(records, out),
+        attachment_section(records),
+        value_error_section(records, out),
+        hessian_section(records),
+        overhead_section(records, treated, control),
+    ):
+        if section:
+            text += "\n" + section
     try:
         figure = learning_curves(records, out / "learning_curves.png")
         text += f"\n![learning curves]({figure.name})\n"

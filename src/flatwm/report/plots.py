@@ -42,3 +42,75 @@ def learning_curves(records: list[RunRecord], path: Path) -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def _pyplot():  # noqa: ANN202 - matplotlib's module
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def return_vs_radius(rows: list[dict], path: Path) -> Path:
+    """Mean return ± SEM against rho (log scale) per task and SAM target; the baseline as a line."""
+    plt = _pyplot()
+    keys = sorted({(r["task"], r["target"]) for r in rows})
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.2), squeeze=False)
+    for ax, (task, target) in zip(axes[0], keys):
+        mine = [r for r in rows if (r["task"], r["target"]) == (task, target)]
+        sam = [r for r in mine if r["rho"] > 0]
+        x = [r["rho"] for r in sam]
+        y = [float(np.mean(r["returns"])) for r in sam]
+        err = [0.0 if len(r["returns"]) < 2 else sem(r["returns"]) for r in sam]
+        ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=f"SAM on {target}")
+        for r in mine:
+            if r["rho"] == 0:
+                ax.axhline(float(np.mean(r["returns"])), color="gray", linestyle="--", label="no SAM")
+        ax.set_xscale("log")
+        ax.set_title(task)
+        ax.set_xlabel("SAM radius rho")
+        ax.set_ylabel(f"return at step {mine[0]['step']}")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def value_error_figure(records: list[RunRecord], path: Path) -> Path:
+    """Left: V-hat(s0) against the discounted return collected, at each run's last evaluation.
+    Right: mean |V - V-hat| over training per task and method."""
+    plt = _pyplot()
+    fig, (scatter, curve) = plt.subplots(1, 2, figsize=(9, 3.4))
+    groups: dict[tuple[str, str], list[RunRecord]] = defaultdict(list)
+    for r in records:
+        groups[(r.task, r.method)].append(r)
+    for (task, method), runs in sorted(groups.items()):
+        label = f"{task} {method}"
+        last = [
+            (v["v_mc"], v["v_hat"])
+            for r in runs
+            for v in r.value_errors
+            if v["step"] == max(w["step"] for w in r.value_errors)
+        ]
+        if last:
+            mc, hat = zip(*last)
+            scatter.scatter(mc, hat, s=12, label=label)
+        steps = sorted(set.intersection(*({v["step"] for v in r.value_errors} for r in runs)))
+        if steps:
+            err = [np.mean([v["abs_error"] for r in runs for v in r.value_errors if v["step"] == s]) for s in steps]
+            curve.plot(steps, err, marker=".", label=label)
+    lims = scatter.get_xlim()
+    scatter.plot(lims, lims, color="gray", linewidth=0.8)
+    scatter.set_xlabel("discounted return collected (V)")
+    scatter.set_ylabel("value predicted at s0 (V-hat)")
+    curve.set_xlabel("environment steps")
+    curve.set_ylabel("mean |V - V-hat|")
+    for ax in (scatter, curve):
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -1,0 +1,107 @@
+"""The report's study sections on fixture run directories written by hand: radius, attachment,
+Hessian, value error and overhead, each with the figures it promises, and silent without data."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from flatwm.report.load import load_runs
+from flatwm.report.sections import (
+    attachment_section,
+    hessian_section,
+    overhead_section,
+    radius_rows,
+    radius_section,
+    value_error_section,
+)
+from flatwm.report.stats import sem
+
+
+def run(
+    root: Path, task: str, seed: int, rho: float, target: str, ret: float, sps: float = 10.0, lam: float | None = None
+) -> Path:
+    d = root / f"{task.replace('/', '-')}-{target}-{rho}-{seed}"
+    d.mkdir(parents=True)
+    cfg = {"agent": "tdmpc2", "task": task, "seed": seed, "sam": {"rho": rho, "target": target}}
+    (d / "config.json").write_text(json.dumps(cfg))
+    (d / "eval.csv").write_text(f"step,episode_reward,seed\n0,1.0,{seed}\n1000,{ret},{seed}\n")
+    (d / "value_error.csv").write_text(
+        "step,episode,v_hat,v_mc,abs_error\n"
+        f"0,0,1.0,3.0,2.0\n1000,0,{ret / 10},{ret / 10 + seed},{seed}\n1000,1,{ret / 10},{ret / 10 + 3 * seed},{3 * seed}\n"
+    )
+    (d / "train.csv").write_text(f"step,steps_per_second\n500,{2 * sps}\n1000,{sps}\n")
+    if lam is not None:
+        (d / "diagnostics.json").write_text(
+            json.dumps({"lambda_max_mean": lam, "r1": {"mean": lam / 100}, "step": 1000})
+        )
+    return d
+
+
+@pytest.fixture
+def runs(tmp_path: Path) -> Path:
+    root = tmp_path / "runs"
+    for seed in (1, 2):
+        run(root, "dmc/humanoid-run", seed, 0.0, "dynamics", 100.0 + seed, sps=10.0, lam=140.0 + seed)
+        for rho, ret in ((1e-3, 80.0), (5e-7, 150.0)):
+            run(root, "dmc/humanoid-run", seed, rho, "dynamics", ret + seed, sps=8.0, lam=90.0 + seed)
+        run(root, "dmc/humanoid-run", seed, 5e-7, "policy", 120.0 + 2 * seed, sps=9.0)
+    return root
+
+
+def test_radius_and_attachment_tables(runs: Path, tmp_path: Path) -> None:
+    pytest.importorskip("matplotlib")
+    records = load_runs([runs])
+    rows = radius_rows(records)
+    assert [(r["target"], r["rho"]) for r in rows] == [("dynamics", 0.0), ("dynamics", 5e-7), ("dynamics", 1e-3)]
+    assert rows[1]["returns"] == [151.0, 152.0]
+    text = radius_section(records, tmp_path)
+    assert "| dmc/humanoid-run | dynamics | 5e-07 | 1000 | 2 | 151.5 ± 0.5 | 492 ± 34 |" in text  # the paper's Table 5
+    assert (tmp_path / "return_vs_radius.png").stat().st_size > 0
+    text = attachment_section(records)
+    assert "| dmc/humanoid-run | none | 1000 | 2 | 101.5 ± 0.5 | 301 ± 11 |" in text  # Table 7
+    assert "| dmc/humanoid-run | policy | 1000 | 2 | 123.0 ± 1.0 | 463 ± 49 |" in text
+
+
+def test_hessian_value_error_and_overhead(runs: Path, tmp_path: Path) -> None:
+    pytest.importorskip("matplotlib")
+    records = load_runs([runs])
+    text = hessian_section(records)
+    assert "| dmc/humanoid-run | tdmpc2 | 2 | 141.5 ± 0.5 |" in text and "141.6 |" in text  # Table 8's value beside
+    assert "2 run(s) have no diagnostics.json" in text  # the policy-target runs
+    text = value_error_section(records, tmp_path)
+    # per run at step 1000: mean(seed, 3 seed) = 2 seed -> runs 2 and 4
+    assert f"| dmc/humanoid-run | tdmpc2 | 1000 | 2 | 3.0 ± {sem([2.0, 4.0]):.1f} |" in text
+    assert (tmp_path / "value_error.png").stat().st_size > 0
+    text = overhead_section(records, "tdmpc2_sam", "tdmpc2")
+    assert "| dmc/humanoid-run | 0.1000 | 0.1250 | 1.25x |" in text
+
+
+def test_sections_say_what_is_missing_and_stay_silent_without_data(tmp_path: Path) -> None:
+    d = run(tmp_path / "one", "dmc/walker-walk", 1, 0.0, "dynamics", 5.0)
+    (d / "value_error.csv").unlink()
+    records = load_runs([tmp_path / "one"])
+    assert radius_section(records, None) == attachment_section(records) == ""
+    assert value_error_section(records, None) == overhead_section(records, "tdmpc2_sam", "tdmpc2") == ""
+    assert "No run has diagnostics yet" in hessian_section(records)
+
+
+def test_report_command_writes_every_section_and_figure(runs: Path, tmp_path: Path) -> None:
+    pytest.importorskip("matplotlib")
+    from flatwm.cli import main
+
+    out = tmp_path / "out"
+    assert main(["report", str(runs), "--out", str(out)]) == 0
+    text = (out / "report.md").read_text()
+    for heading in (
+        "## Return against SAM's radius",
+        "## Where SAM is applied",
+        "## Value error",
+        "## Top Hessian",
+        "## Compute overhead",
+    ):
+        assert heading in text, heading
+    for figure in ("learning_curves.png", "return_vs_radius.png", "value_error.png"):
+        assert (out / figure).stat().st_size > 0 and f"({figure})" in text
