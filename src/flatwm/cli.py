@@ -124,7 +124,7 @@ def cmd_bench(overrides: Sequence[str]) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from flatwm.experiments import expand, load_spec
-    from flatwm.experiments.local import default_workers, run_local, run_state
+    from flatwm.experiments.local import default_workers, progress_table, run_local, run_state
 
     spec = load_spec(Path(args.spec))
     runs = expand(spec, Path(args.out))
@@ -141,12 +141,18 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         why = f": {outcome.error.strip().splitlines()[-1]}" if outcome.error else ""
         print(f"[{done}/{total}] {outcome.status:8s} {outcome.run.label()}{tail}{why}", flush=True)
 
+    steps = {r.id: r.config().steps for r in runs}
+
+    def progress(finished: set[str]) -> None:
+        print(progress_table(runs, finished, steps), flush=True)
+
+    live = progress if args.progress_every > 0 else None
     if args.engine == "ray":
         from flatwm.experiments.ray import run_ray
 
-        outcomes = run_ray(runs, args.threads, args.gpus, args.retries, args.address, report)
+        outcomes = run_ray(runs, args.threads, args.gpus, args.retries, args.address, report, live, args.progress_every)
     else:
-        outcomes = run_local(runs, workers, args.threads, args.retries, report)
+        outcomes = run_local(runs, workers, args.threads, args.retries, report, live, args.progress_every)
     failed = [o for o in outcomes if o.status == "failed"]
     print(
         f"{len(outcomes) - len(failed)} of {len(outcomes)} runs complete; {len(failed)} failed (tracebacks in failure.txt)"
@@ -252,6 +258,9 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--threads", type=int, default=1, help="torch threads (CPUs) per run")
     sweep.add_argument("--gpus", type=float, default=0.0, help="GPUs per run (Ray)")
     sweep.add_argument("--retries", type=int, default=0, help="further attempts for a failing run")
+    sweep.add_argument(
+        "--progress-every", type=float, default=60.0, help="seconds between live progress tables (0: none)"
+    )
     diagnose = sub.add_parser(
         "diagnose", help="Hessian spectrum, sharpness and value-error bound of runs: flatwm diagnose RUN_OR_SWEEP"
     )

@@ -14,7 +14,7 @@ from conftest import TINY_TDMPC2  # noqa: E402
 
 from flatwm.agents.tdmpc2 import TDMPC2Agent  # noqa: E402
 from flatwm.experiments import expand  # noqa: E402
-from flatwm.experiments.local import execute, run_local, run_state  # noqa: E402
+from flatwm.experiments.local import execute, progress_table, run_local, run_state  # noqa: E402
 from flatwm.train import checkpoint  # noqa: E402
 
 TINY = {**TINY_TDMPC2, "eval_freq": 1000, "eval_episodes": 1, "checkpoint_freq": 500}
@@ -32,9 +32,20 @@ SPEC = {
 def test_local_sweep_isolates_failures_skips_and_resumes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     runs = expand(SPEC, tmp_path)
     seen: list[tuple[str, str]] = []
+    tables: list[str] = []
+    steps = {r.id: r.config().steps for r in runs}
     outcomes = run_local(
-        runs, workers=2, threads_per_run=1, retries=1, report=lambda o, d, t: seen.append((o.run.task, o.status))
+        runs,
+        workers=2,
+        threads_per_run=1,
+        retries=1,
+        report=lambda o, d, t: seen.append((o.run.task, o.status)),
+        progress=lambda finished: tables.append(progress_table(runs, finished, steps)),
+        every=1.0,
     )
+    # the live table: every unfinished run with its step out of its budget
+    assert tables and tables[0].startswith("progress: ") and "dmc/cartpole-swingup" in tables[-1]
+    assert f"/{steps[runs[0].id]:<9d}" in tables[0]
     by_task = {}
     for o in outcomes:
         by_task.setdefault(o.run.task, []).append(o)

@@ -79,6 +79,30 @@ def _clear_partial(run_dir: Path) -> None:
         (run_dir / name).unlink(missing_ok=True)
 
 
+def last_step(run_dir: Path) -> int:
+    """The step of the run's last logged episode (0 before its first)."""
+    path = run_dir / "train.csv"
+    if not path.exists():
+        return 0
+    with path.open() as f:
+        lines = f.read().splitlines()
+    if len(lines) < 2:
+        return 0
+    header, last = lines[0].split(","), lines[-1].split(",")
+    return int(float(last[header.index("step")])) if "step" in header and len(last) == len(header) else 0
+
+
+def progress_table(runs: list[Run], finished: set[str], steps: dict[str, int]) -> str:
+    """One line per unfinished run: its progress (from its train.csv) and label."""
+    waiting = [r for r in runs if r.id not in finished]
+    lines = [f"progress: {len(finished)} of {len(runs)} finished"]
+    for r in waiting:
+        done, total = last_step(r.run_dir), steps.get(r.id, 0)
+        bar = f"{done:>9d}/{total:<9d} {100 * done / total:5.1f}%" if total else f"{done:>9d}"
+        lines.append(f"  {r.id}  {bar}  {r.label()}")
+    return "\n".join(lines)
+
+
 def default_workers(threads_per_run: int) -> int:
     return max(1, (os.cpu_count() or 1) // max(threads_per_run, 1))
 
@@ -89,8 +113,11 @@ def run_local(
     threads_per_run: int,
     retries: int = 0,
     report: Callable[[Outcome, int, int], None] | None = None,
+    progress: Callable[[set[str]], None] | None = None,
+    every: float = 60.0,
 ) -> list[Outcome]:
-    """Run everything not complete yet; ``report(outcome, done, total)`` after each run."""
+    """Run everything not complete yet; ``report(outcome, done, total)`` after each run, and
+    ``progress(finished_ids)`` every ``every`` seconds in which no run finished."""
     runs = list(runs)
     todo, outcomes = split_done(runs, report)
     total = len(runs)
@@ -100,7 +127,9 @@ def run_local(
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
         pending: dict[Future, Run] = {pool.submit(execute, with_threads(r, threads_per_run), retries): r for r in todo}
         while pending:
-            finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+            finished, _ = wait(pending, timeout=every if progress else None, return_when=FIRST_COMPLETED)
+            if not finished and progress:
+                progress({o.run.id for o in outcomes})
             for future in finished:
                 run = pending.pop(future)
                 try:

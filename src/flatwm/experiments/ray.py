@@ -22,7 +22,10 @@ def run_ray(
     retries: int = 0,
     address: str | None = None,
     report: Callable[[Outcome, int, int], None] | None = None,
+    progress: Callable[[set[str]], None] | None = None,
+    every: float = 60.0,
 ) -> list[Outcome]:
+    """As :func:`flatwm.experiments.local.run_local`, each run a Ray task."""
     try:
         import ray
     except ImportError as err:
@@ -40,7 +43,11 @@ def run_ray(
             task = ray.remote(num_cpus=threads_per_run, num_gpus=gpus_per_run, max_retries=0)(execute)
             pending = {task.remote(with_threads(r, threads_per_run), retries): r for r in todo}
             while pending:
-                done, _ = ray.wait(list(pending), num_returns=1)
+                done, _ = ray.wait(list(pending), num_returns=1, timeout=every if progress else None)
+                if not done:
+                    if progress:
+                        progress({o.run.id for o in outcomes})
+                    continue
                 run = pending.pop(done[0])
                 try:
                     outcome = ray.get(done[0])
