@@ -27,3 +27,14 @@ def load(path: Path, mmap: bool = False) -> dict[str, Any]:
         raise FileNotFoundError(f"no checkpoint at {path}")
     # our own files hold numpy RNG states and plain Python objects besides tensors
     return torch.load(path, map_location="cpu", weights_only=False, mmap=mmap)
+
+
+# what a resumed run may change: how it runs, not what it computes
+FREE_KEYS = ("resume", "progress", "device", "threads", "enable_wandb")
+
+
+def refuse_changed_config(saved: dict[str, Any], given: dict[str, Any]) -> None:
+    """Refuse to resume a checkpoint with a config that differs from the one it was written with."""
+    changed = {k: (saved.get(k), v) for k, v in given.items() if k not in FREE_KEYS and saved.get(k) != v}
+    if changed:
+        raise ValueError(f"resume=true with a config that differs from the checkpoint's: {changed} (saved, given)")

@@ -206,11 +206,7 @@ class Trainer:
 
     def restore(self) -> None:
         state = checkpoint.load(self.checkpoint_path)
-        saved, ours = state["config"], to_dict(self.cfg)
-        free = ("resume", "progress", "device", "threads", "enable_wandb")
-        changed = {k: (saved.get(k), v) for k, v in ours.items() if k not in free and saved.get(k) != v}
-        if changed:
-            raise ValueError(f"resume=true with a config that differs from the checkpoint's: {changed} (saved, given)")
+        checkpoint.refuse_changed_config(state["config"], to_dict(self.cfg))
         self.agent.load_state_dict(state["agent"])
         if state["buffer"] is not None:
             self.buffer.load_state_dict(state["buffer"])

@@ -30,8 +30,6 @@ from flatwm.train.logging import RunLogger
 from flatwm.train.loop import evaluate
 from flatwm.train.seeding import global_rng_state, set_global_rng_state
 
-FREE_KEYS = ("resume", "progress", "device", "threads", "enable_wandb")
-
 
 @dataclass
 class StreamState:
@@ -97,10 +95,7 @@ class StreamTrainer:
 
     def restore(self) -> None:
         state = checkpoint.load(self.checkpoint_path)
-        saved, ours = state["config"], to_dict(self.cfg)
-        changed = {k: (saved.get(k), v) for k, v in ours.items() if k not in FREE_KEYS and saved.get(k) != v}
-        if changed:
-            raise ValueError(f"resume=true with a config that differs from the checkpoint's: {changed} (saved, given)")
+        checkpoint.refuse_changed_config(state["config"], to_dict(self.cfg))
         if state["buffer"] is None and not state["loop"]["complete"]:
             raise ValueError(
                 f"{self.checkpoint_path} holds no replay buffer (save_buffer=false): it cannot be resumed exactly"
