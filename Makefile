@@ -3,6 +3,8 @@ PYTHON ?= python3
 VENV ?= .venv
 # The CPU wheel by default; CUDA users override, e.g. `make test TORCH_SPEC='torch>=2.3'`.
 TORCH_SPEC ?= torch==2.13.0
+# pip only finds these by backtracking (mujoco 4.1.0 needs a mujoco-core that is not published)
+PINS ?= mujoco==4.0.1 dm-control==1.0.52
 EXTRAS ?= dev
 PYTEST_ARGS ?=
 
@@ -17,7 +19,7 @@ $(BIN)/python:
 $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet "$(TORCH_SPEC)"
-	$(BIN)/python -m pip install --quiet -e ".[$(EXTRAS)]" "$(TORCH_SPEC)"
+	$(BIN)/python -m pip install --quiet -e ".[$(EXTRAS)]" "$(TORCH_SPEC)" $(PINS)
 	touch $@
 
 setup: $(STAMP)

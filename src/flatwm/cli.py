@@ -87,7 +87,10 @@ def cmd_describe(overrides: Sequence[str]) -> int:
     cfg = _config(overrides)
     env = make(cfg.task, cfg.seed)
     try:
-        print(json.dumps(agent_module(cfg.agent).describe(cfg, env), indent=2))
+        described = agent_module(cfg.agent).describe(cfg, env)
+        if hasattr(env, "describe"):  # the environment's own account: dims, actuators, reward terms
+            described["environment"] = env.describe()
+        print(json.dumps(described, indent=2))
     finally:
         env.close()
     return 0

@@ -19,6 +19,11 @@ class Suite:
 SUITES: dict[str, Suite] = {
     "dmc": Suite("flatwm.envs.dmc", "dmc", "DeepMind Control Suite, e.g. dmc/dog-run"),
     "atari": Suite("flatwm.envs.atari", "atari", "the 26 Atari-100k games as TWISTER plays them, e.g. atari/Pong"),
+    "humanoidbench": Suite(
+        "flatwm.envs.humanoidbench",
+        "humanoid",
+        "a HumanoidBench-style suite on H1 (+ Shadow hands), e.g. humanoidbench/h1hand-walk",
+    ),
     "gym": Suite("flatwm.envs.gym", "gym", "any Gymnasium environment with a Box action space, e.g. gym/Pendulum-v1"),
 }
 

@@ -1,0 +1,107 @@
+"""A HumanoidBench task as a flatwm environment: HumanoidBench's control step of 0.02 s (10
+physics steps of 0.002 s), 1000 steps per episode, a reset to the standing keyframe with uniform
++-0.01 noise on qpos, actions in [-1, 1] mapped linearly onto the servos' control ranges, and the
+full qpos and qvel as the observation. ``info`` carries each reward term and ``success`` (the
+episode's return so far has reached the task's success bar)."""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import mujoco
+import numpy as np
+import torch
+from torch import Tensor
+
+from flatwm.envs.humanoidbench import robot
+from flatwm.envs.humanoidbench.tasks import TASKS
+
+ROBOTS = {"h1hand": True, "h1": False}  # name -> with hands
+FRAME_SKIP = 10
+TIMESTEP = 0.002
+EPISODE_STEPS = 1000
+NOISE = 0.01
+# H1's standing keyframe (HumanoidBench's qpos0): root at 0.98 m, hips flexed -0.4, knees 0.8, ankles -0.4
+BODY_QPOS0 = [0, 0, 0.98, 1, 0, 0, 0] + [0, 0, -0.4, 0.8, -0.4] * 2 + [0] * 9
+
+
+def compile_model(robot_name: str, task: str) -> mujoco.MjModel:
+    spec = robot.build(hands=ROBOTS[robot_name])
+    TASKS[task].scene(spec)
+    spec.option.timestep = TIMESTEP
+    with warnings.catch_warnings():  # the hands' own compiler settings lose to H1's: expected
+        warnings.simplefilter("ignore", UserWarning)
+        return spec.compile()
+
+
+class HumanoidBenchEnv:
+    episodic = True
+
+    def __init__(self, robot_name: str, task: str, seed: int) -> None:
+        if robot_name not in ROBOTS:
+            raise ValueError(
+                f"unknown robot {robot_name!r} in humanoidbench/{robot_name}-{task}; robots: {sorted(ROBOTS)}"
+            )
+        if task not in TASKS:
+            raise ValueError(f"unknown HumanoidBench task {task!r}; tasks: {sorted(TASKS)}")
+        self.name = f"humanoidbench/{robot_name}-{task}"
+        self.task = TASKS[task]
+        self.model = compile_model(robot_name, task)
+        self.data = mujoco.MjData(self.model)
+        self.obs_dim = self.model.nq + self.model.nv
+        self.action_dim = self.model.nu
+        self.max_episode_steps = EPISODE_STEPS
+        self._low, self._high = self.model.actuator_ctrlrange[:, 0].copy(), self.model.actuator_ctrlrange[:, 1].copy()
+        self.qpos0 = np.zeros(self.model.nq)
+        self.qpos0[: len(BODY_QPOS0)] = BODY_QPOS0
+        self._rng = np.random.default_rng(seed)
+        self._t, self._return = 0, 0.0
+
+    def _obs(self) -> Tensor:
+        return torch.from_numpy(np.concatenate([self.data.qpos, self.data.qvel]).astype(np.float32))
+
+    def reset(self) -> Tensor:
+        mujoco.mj_resetData(self.model, self.data)
+        qpos = self.qpos0 + self._rng.uniform(-NOISE, NOISE, self.model.nq)
+        qpos[3:7] /= np.linalg.norm(qpos[3:7])
+        self.data.qpos[:] = qpos
+        mujoco.mj_forward(self.model, self.data)
+        self._t, self._return = 0, 0.0
+        return self._obs()
+
+    def step(self, action: Tensor) -> tuple[Tensor, float, bool, dict[str, float]]:
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(-1), -1.0, 1.0)
+        if a.shape != (self.action_dim,):
+            raise ValueError(f"{self.name} takes actions of {self.action_dim} values, got {a.shape[0]}")
+        self.data.ctrl[:] = self._low + (a + 1) * 0.5 * (self._high - self._low)
+        mujoco.mj_step(self.model, self.data, nstep=FRAME_SKIP)
+        reward, terms = self.task.reward(self.data)
+        terminated = self.task.terminated(self.data)
+        self._t += 1
+        self._return += reward
+        info = {**terms, "terminated": float(terminated), "success": float(self._return >= self.task.success_bar)}
+        return self._obs(), reward, terminated or self._t >= self.max_episode_steps, info
+
+    def describe(self) -> dict[str, Any]:
+        m = self.model
+        names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_ACTUATOR, i) for i in range(m.nu)]
+        return {
+            "task": self.name,
+            "obs_dim": self.obs_dim,
+            "action_dim": self.action_dim,
+            "nq": m.nq,
+            "nv": m.nv,
+            "actuators": names,
+            "reward_terms": self.task.terms,
+            "success_bar": self.task.success_bar,
+        }
+
+    def rng_state(self) -> Any:
+        return self._rng.bit_generator.state
+
+    def set_rng_state(self, state: Any) -> None:
+        self._rng.bit_generator.state = state
+
+    def close(self) -> None:
+        pass
