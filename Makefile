@@ -37,6 +37,7 @@ bench: setup
 	$(BIN)/python benchmarks/sam_overhead.py
 	$(BIN)/python benchmarks/tdmpc2.py
 	$(BIN)/python benchmarks/twister.py
+	$(BIN)/python benchmarks/humanoidbench.py
 
 demo: setup
 	$(BIN)/python examples/demo.py
