@@ -30,7 +30,7 @@ def test_every_task_builds_resets_and_steps(name: str) -> None:
     for _ in range(30):
         obs, reward, done, info = env.step(torch.from_numpy(rng.uniform(-1, 1, env.action_dim)))
         assert 0.0 <= reward <= 1.0 and torch.isfinite(obs).all()
-        assert {"small_control", "standing", "upright", "terminated", "success"} <= set(info)
+        assert {*env.task.terms, "terminated", "success"} <= set(info)
         if done:
             break
 
@@ -136,3 +136,28 @@ def test_tdmpc2_trains_on_the_suite(tmp_path, task: str) -> None:  # noqa: ANN00
         rows = list(csv.DictReader(f))
     assert rows and "termination_loss" in rows[-1] and math.isfinite(float(rows[-1]["consistency_loss"]))
     assert all(int(r["episode_length"]) < 1000 for r in rows)  # a random H1 falls: episodes terminate
+
+
+def test_crawl_never_terminates_and_obstacles_discount_on_contact() -> None:
+    crawl = make("humanoidbench/h1-crawl", 0)
+    crawl.reset()
+    crawl.data.qpos[2] = 0.15  # fallen flat: crawl has no termination
+    mujoco.mj_forward(crawl.model, crawl.data)
+    assert not crawl.task.terminated(crawl.data)
+    for task, key, place in (("pole", "pole_discount", (1.0, 0.75)), ("hurdle", "wall_discount", (3.0, 4.5))):
+        env = make(f"humanoidbench/h1-{task}", 0)
+        env.reset()
+        assert env.task.reward(env.data)[1][key] == 1.0  # at the start nothing is touched
+        env.data.qpos[:2] = place  # the torso inside a pole / a barrier
+        mujoco.mj_forward(env.model, env.data)
+        reward, terms = env.task.reward(env.data)
+        assert terms[key] == 0.1
+        if task == "hurdle":
+            assert reward == pytest.approx(0.1 * np.prod([terms[k] for k in terms if k != key]))
+
+
+def test_describe_names_dims_actuators_and_terms() -> None:
+    d = make("humanoidbench/h1hand-stair", 0).describe()
+    assert (d["obs_dim"], d["action_dim"], d["nq"], d["nv"]) == (147, 59, 74, 73)
+    assert d["actuators"][0] == "left_hip_yaw" and sum(a.startswith("lh_") for a in d["actuators"]) == 20
+    assert d["reward_terms"] == ("small_control", "standing", "upright", "move") and d["success_bar"] == 700.0

@@ -111,8 +111,8 @@ def _attach_hand(h1: mujoco.MjSpec, side: str) -> None:
 
 
 def build(hands: bool = True) -> mujoco.MjSpec:
-    """H1 (with servos, head and foot sites, the pelvis sub-tree velocity sensor), with both hands
-    attached when ``hands``."""
+    """H1 (with servos, head and foot sites as HumanoidBench places them, the pelvis sub-tree
+    velocity sensor; Menagerie already has the ``imu`` site), with both hands when ``hands``."""
     spec = mujoco.MjSpec.from_file(str(h1_path()))
     _to_servos(spec)
     torso = spec.body("torso_link")

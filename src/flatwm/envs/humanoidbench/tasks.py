@@ -71,6 +71,119 @@ def floor(spec: mujoco.MjSpec) -> None:
     spec.worldbody.add_light(pos=[0.0, 0.0, 4.0], dir=[0.0, 0.0, -1.0], diffuse=[0.8, 0.8, 0.8])
 
 
+def touching(data: Any, prefix: str) -> bool:
+    """Whether any contact involves a geom whose name starts with ``prefix``."""
+    model = data.model
+    for c in data.contact[: data.ncon]:
+        for g in (c.geom1, c.geom2):
+            name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(g))
+            if name and name.startswith(prefix):
+                return True
+    return False
+
+
+def crawl_reward(data: Any) -> tuple[float, Terms]:
+    low, high = 0.6, 1.0  # HumanoidBench's crawl height 0.8 +- 0.2
+    pelvis_quat = data.body("pelvis").xquat
+    terms = {
+        "small_control": small_control(data),
+        "crawling": float(tolerance(data.site("imu").xpos[2], bounds=(low, high), margin=1)),
+        "crawling_head": float(tolerance(data.site("head").xpos[2], bounds=(low, high), margin=1)),
+        "move": move(data, WALK_SPEED),
+        "orientation": float(tolerance(np.linalg.norm(pelvis_quat - np.array([0.75, 0, 0.65, 0])), margin=1)),
+        "in_tunnel": float(tolerance(data.site("imu").xpos[1], bounds=(-1, 1), margin=0)),
+    }
+    shaped = 0.1 * terms["small_control"] + 0.25 * min(terms["crawling"], terms["crawling_head"])
+    shaped += 0.4 * terms["move"] + 0.25 * terms["orientation"]
+    return shaped * terms["in_tunnel"], terms
+
+
+def stair_reward(data: Any) -> tuple[float, Terms]:
+    head = data.site("head").xpos[2]
+    clear = [
+        tolerance(head - data.site(f"{side}_foot").xpos[2], bounds=(1.2, float("inf")), margin=0.45)
+        for side in ("left", "right")
+    ]
+    terms = {"small_control": small_control(data), "standing": float(np.prod(clear)), "upright": upright(data, 0.5)}
+    terms["move"] = move(data, WALK_SPEED)
+    return float(np.prod(list(terms.values()))), terms
+
+
+def hurdle_reward(data: Any) -> tuple[float, Terms]:
+    terms = {"small_control": small_control(data), "standing": standing(data), "upright": upright(data, 0.8)}
+    terms["move"] = move(data, RUN_SPEED)
+    terms["wall_discount"] = 0.1 if touching(data, "barrier") else 1.0
+    return float(np.prod(list(terms.values()))), terms
+
+
+def pole_reward(data: Any) -> tuple[float, Terms]:
+    terms = {"small_control": small_control(data), "standing": standing(data), "upright": upright(data)}
+    terms["move"] = move(data, WALK_SPEED)
+    terms["pole_discount"] = 0.1 if touching(data, "pole") else 1.0
+    stand = terms["small_control"] * terms["standing"] * terms["upright"]
+    return (0.5 * stand + 0.5 * terms["move"]) * terms["pole_discount"], terms
+
+
+def torso_tilted(data: Any) -> bool:
+    return bool(data.body("torso_link").xmat[8] < 0.1)
+
+
+def never(data: Any) -> bool:
+    return False
+
+
+def _box(body: Any, name: str, pos: list[float], size: list[float]) -> None:
+    body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, pos=pos, size=size, rgba=[0.45, 0.45, 0.5, 1])
+
+
+def tunnel(spec: mujoco.MjSpec) -> None:
+    """Walls and a ceiling from x = 2.2 to 18.2 m, the ceiling's underside at 1.15 m."""
+    floor(spec)
+    body = spec.worldbody.add_body(name="tunnel", pos=[2.2, 0, 0])
+    _box(body, "tunnel_left_wall", [8, -1.35, 0.775], [8, 0.2, 0.775])
+    _box(body, "tunnel_right_wall", [8, 1.35, 0.775], [8, 0.2, 0.775])
+    _box(body, "tunnel_ceiling", [8, 0, 1.35], [8, 1.15, 0.2])
+
+
+def stairs(spec: mujoco.MjSpec) -> None:
+    """Four flights up and down of five 0.18 m steps, 0.6 m deep, centred at x = 3.2, 9.2, 15.2
+    and 21.2 m, between side walls."""
+    floor(spec)
+    body = spec.worldbody.add_body(name="stairs", pos=[0.2, 0, 0])
+    for i, x in enumerate((3.0, 9.0, 15.0, 21.0)):
+        for k, half in enumerate((2.7, 2.1, 1.5, 0.9, 0.3)):
+            _box(body, f"stair_{i}_{k}", [x, 0, 0.09 + 0.18 * k], [half, 5.0, 0.09])
+    _box(body, "stairs_left_wall", [13.5, -5.05, 2], [15.5, 0.1, 2])
+    _box(body, "stairs_right_wall", [13.5, 5.05, 2], [15.5, 0.1, 2])
+    _box(body, "stairs_back_wall", [-2.1, 0, 2], [0.1, 7.25, 2])
+
+
+def hurdles(spec: mujoco.MjSpec) -> None:
+    """Ten hurdles 0.375 m high every 7 m from x = 7 to 70 m, between barriers (touching a
+    barrier discounts the reward, as HumanoidBench's code does)."""
+    floor(spec)
+    for i, x in enumerate(range(7, 71, 7)):
+        _box(spec.worldbody, f"hurdle_{i}", [x, 0, 0.1875], [0.03, 5, 0.1875])
+    _box(spec.worldbody, "barrier_left", [35.0, -4.725, 1], [35.5, 0.275, 1])
+    _box(spec.worldbody, "barrier_right", [35.0, 4.725, 1], [35.5, 0.275, 1])
+    _box(spec.worldbody, "barrier_behind", [-0.525, 0, 1], [0.05, 5, 1])
+
+
+def poles(spec: mujoco.MjSpec) -> None:
+    """41 rows of 2 m poles (radius 0.05) from x = 1 to 41 m: four in odd rows, three in even rows."""
+    floor(spec)
+    for row in range(1, 42):
+        ys = (2.25, 0.75, -0.75, -2.25) if row % 2 else (1.5, 0.0, -1.5)
+        for c, y in enumerate(ys):
+            spec.worldbody.add_geom(
+                name=f"pole_r{row}_c{c + 1}",
+                type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+                pos=[float(row), y, 1.0],
+                size=[0.05, 1.0, 0.0],
+                rgba=[0.6, 0.4, 0.2, 1],
+            )
+
+
 @dataclass(frozen=True)
 class Task:
     name: str
@@ -81,19 +194,21 @@ class Task:
     terms: tuple[str, ...]  # the reward's factors, as info reports them
 
 
+LOCOMOTION_TERMS = ("small_control", "standing", "upright", "move")
+
 TASKS: dict[str, Task] = {
-    "stand": Task(
-        "stand", locomotion(0.0), pelvis_below(0.2), floor, 800.0, ("small_control", "standing", "upright", "dont_move")
-    ),
-    "walk": Task(
-        "walk",
-        locomotion(WALK_SPEED),
-        pelvis_below(0.2),
-        floor,
+    "stand": Task("stand", locomotion(0.0), pelvis_below(0.2), floor, 800.0, (*LOCOMOTION_TERMS[:3], "dont_move")),
+    "walk": Task("walk", locomotion(WALK_SPEED), pelvis_below(0.2), floor, 700.0, LOCOMOTION_TERMS),
+    "run": Task("run", locomotion(RUN_SPEED), pelvis_below(0.2), floor, 700.0, LOCOMOTION_TERMS),
+    "crawl": Task(
+        "crawl",
+        crawl_reward,
+        never,
+        tunnel,
         700.0,
-        ("small_control", "standing", "upright", "move"),
+        ("small_control", "crawling", "crawling_head", "move", "orientation", "in_tunnel"),
     ),
-    "run": Task(
-        "run", locomotion(RUN_SPEED), pelvis_below(0.2), floor, 700.0, ("small_control", "standing", "upright", "move")
-    ),
+    "stair": Task("stair", stair_reward, torso_tilted, stairs, 700.0, LOCOMOTION_TERMS),
+    "hurdle": Task("hurdle", hurdle_reward, pelvis_below(0.2), hurdles, 700.0, (*LOCOMOTION_TERMS, "wall_discount")),
+    "pole": Task("pole", pole_reward, pelvis_below(0.5), poles, 700.0, (*LOCOMOTION_TERMS, "pole_discount")),
 }
