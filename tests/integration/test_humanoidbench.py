@@ -25,7 +25,9 @@ def test_every_task_builds_resets_and_steps(name: str) -> None:
     env = make(name, 0)
     obs = env.reset()
     robot = name.split("/")[1].split("-")[0]
-    assert (env.obs_dim, env.action_dim) == DIMS[robot] and obs.shape == (DIMS[robot][0],)
+    # the robot's qpos and qvel, then those of the task's free props (board, sphere, chair)
+    props = {"balance_simple": 13, "balance_hard": 26, "sit_hard": 13}.get(name.split("-", 1)[1], 0)
+    assert (env.obs_dim, env.action_dim) == (DIMS[robot][0] + props, DIMS[robot][1]) and obs.shape == (env.obs_dim,)
     rng = np.random.default_rng(0)
     for _ in range(30):
         obs, reward, done, info = env.step(torch.from_numpy(rng.uniform(-1, 1, env.action_dim)))
@@ -161,3 +163,27 @@ def test_describe_names_dims_actuators_and_terms() -> None:
     assert (d["obs_dim"], d["action_dim"], d["nq"], d["nv"]) == (147, 59, 74, 73)
     assert d["actuators"][0] == "left_hip_yaw" and sum(a.startswith("lh_") for a in d["actuators"]) == 20
     assert d["reward_terms"] == ("small_control", "standing", "upright", "move") and d["success_bar"] == 700.0
+
+
+def test_balance_terminates_when_the_board_touches_the_floor() -> None:
+    env = make("humanoidbench/h1-balance_hard", 0)
+    env.reset()
+    assert not env.task.terminated(env.data) and env.data.qpos[2] > 1.3  # on the board, on the sphere
+    board = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_BODY, "board_body")
+    adr = env.model.jnt_qposadr[env.model.body_jntadr[board]]
+    env.data.qpos[adr + 2] = 0.02  # the board down on the floor
+    mujoco.mj_forward(env.model, env.data)
+    assert env.task.terminated(env.data)
+
+
+def test_sit_terms_and_the_hard_start() -> None:
+    env = make("humanoidbench/h1-sit_simple", 0)
+    env.reset()
+    chair = env.data.body("chair").xpos.copy()
+    env.data.qpos[:3] = [chair[0] + 0.1, chair[1], 0.7]  # over the seat, at sitting height
+    mujoco.mj_forward(env.model, env.data)
+    _, terms = env.task.reward(env.data)
+    assert terms["sitting"] == 1.0 and terms["on_chair"] == 1.0
+    hard = make("humanoidbench/h1-sit_hard", 0)
+    starts = [hard.reset()[:2].numpy() for _ in range(5)]
+    assert all(0.2 <= x <= 0.4 and -0.15 <= y <= 0.15 for x, y in starts) and len({float(x) for x, _ in starts}) == 5

@@ -1,6 +1,6 @@
 """A HumanoidBench-style suite on the Unitree H1, with two Shadow hands (``h1hand-<task>``) or
 without (``h1-<task>``), assembled offline from pip packages (see ``robot.py``): HumanoidBench's
-task definitions on MuJoCo 4. Tasks so far: stand, walk, run, crawl, stair, hurdle, pole."""
+task definitions on MuJoCo 4: the 11 tasks of the paper's suite."""
 
 from __future__ import annotations
 

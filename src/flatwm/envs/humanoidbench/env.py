@@ -22,8 +22,12 @@ FRAME_SKIP = 10
 TIMESTEP = 0.002
 EPISODE_STEPS = 1000
 NOISE = 0.01
-# H1's standing keyframe (HumanoidBench's qpos0): root at 0.98 m, hips flexed -0.4, knees 0.8, ankles -0.4
-BODY_QPOS0 = [0, 0, 0.98, 1, 0, 0, 0] + [0, 0, -0.4, 0.8, -0.4] * 2 + [0] * 9
+# H1's standing keyframe (HumanoidBench's qpos0): hips pitched -0.4, knees 0.8, ankles -0.4, all else 0
+KEYFRAME = {
+    f"{side}_{joint}": value
+    for side in ("left", "right")
+    for joint, value in (("hip_pitch", -0.4), ("knee", 0.8), ("ankle", -0.4))
+}
 
 
 def compile_model(robot_name: str, task: str) -> mujoco.MjModel:
@@ -53,8 +57,11 @@ class HumanoidBenchEnv:
         self.action_dim = self.model.nu
         self.max_episode_steps = EPISODE_STEPS
         self._low, self._high = self.model.actuator_ctrlrange[:, 0].copy(), self.model.actuator_ctrlrange[:, 1].copy()
-        self.qpos0 = np.zeros(self.model.nq)
-        self.qpos0[: len(BODY_QPOS0)] = BODY_QPOS0
+        # props' free joints start where their bodies are placed; the robot at the task's keyframe
+        self.qpos0 = self.model.qpos0.copy()
+        self.qpos0[:7] = [*self.task.root, 1.0, 0.0, 0.0, 0.0]
+        for joint, value in KEYFRAME.items():
+            self.qpos0[self.model.jnt_qposadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, joint)]] = value
         self._rng = np.random.default_rng(seed)
         self._t, self._return = 0, 0.0
 
@@ -64,7 +71,11 @@ class HumanoidBenchEnv:
     def reset(self) -> Tensor:
         mujoco.mj_resetData(self.model, self.data)
         qpos = self.qpos0 + self._rng.uniform(-NOISE, NOISE, self.model.nq)
-        qpos[3:7] /= np.linalg.norm(qpos[3:7])
+        if self.task.randomise is not None:
+            self.task.randomise(qpos, self._rng)
+        for j in np.flatnonzero(self.model.jnt_type == mujoco.mjtJoint.mjJNT_FREE):
+            adr = self.model.jnt_qposadr[j] + 3
+            qpos[adr : adr + 4] /= np.linalg.norm(qpos[adr : adr + 4])
         self.data.qpos[:] = qpos
         mujoco.mj_forward(self.model, self.data)
         self._t, self._return = 0, 0.0

@@ -192,7 +192,109 @@ class Task:
     scene: Callable[[mujoco.MjSpec], None]
     success_bar: float
     terms: tuple[str, ...]  # the reward's factors, as info reports them
+    root: tuple[float, float, float] = (0.0, 0.0, 0.98)  # the keyframe's pelvis position
+    randomise: Callable[[np.ndarray, np.random.Generator], None] | None = None  # on qpos at reset
 
+
+def balance_reward(data: Any) -> tuple[float, Terms]:
+    terms = {
+        "small_control": small_control(data),
+        "standing": standing(data, STAND_HEIGHT + 0.37),  # on the board: head 0.37 m higher
+        "upright": upright(data),
+        "dont_move": dont_move(data),
+    }
+    return float(np.prod(list(terms.values()))), terms
+
+
+def balance_terminated(data: Any) -> bool:
+    """The pelvis below 0.8 m, the sphere touching anything but the floor or the board, or the
+    floor touching anything but the sphere."""
+    if data.qpos[2] < 0.8:
+        return True
+    m = data.model
+    floor_id, sphere, board = (
+        mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in ("floor", "pivot_sphere", "board")
+    )
+    for c in data.contact[: data.ncon]:
+        pair = {int(c.geom1), int(c.geom2)}
+        if sphere in pair and not pair & {floor_id, board}:
+            return True
+        if floor_id in pair and sphere not in pair:
+            return True
+    return False
+
+
+def balance_scene(free_sphere: bool) -> Callable[[mujoco.MjSpec], None]:
+    def scene(spec: mujoco.MjSpec) -> None:
+        """A 0.3 x 1.1 m board, free, on a sphere of radius 0.17 (fixed, or free for the hard task)."""
+        floor(spec)
+        board = spec.worldbody.add_body(name="board_body", pos=[0, 0, 0.37])
+        board.add_freejoint()
+        _box(board, "board", [0, 0, 0], [0.15, 0.55, 0.03])
+        pivot = spec.worldbody.add_body(name="pivot", pos=[0, 0, 0.17])
+        if free_sphere:
+            pivot.add_freejoint()
+        pivot.add_geom(
+            name="pivot_sphere", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.17, 0, 0], rgba=[0.3, 0.3, 0.3, 1]
+        )
+
+    return scene
+
+
+def sit_reward(data: Any) -> tuple[float, Terms]:
+    chair = data.body("chair").xpos
+    head, imu = data.site("head").xpos[2], data.site("imu").xpos[2]
+    terms = {
+        "small_control": small_control(data),
+        "sitting": float(tolerance(data.qpos[2], bounds=(0.68, 0.72), margin=0.2)),
+        "on_chair": float(
+            tolerance(data.qpos[0] - chair[0], bounds=(-0.19, 0.19), margin=0.2)
+            * tolerance(data.qpos[1] - chair[1], margin=0.1)
+        ),
+        "upright": float(
+            tolerance(
+                data.body("torso_link").xmat[8],
+                bounds=(0.95, float("inf")),
+                sigmoid="linear",
+                margin=0.9,
+                value_at_margin=0,
+            )
+        ),
+        "posture": float(tolerance(head - imu, bounds=(0.35, 0.45), margin=0.3)),
+        "dont_move": dont_move(data),
+    }
+    sit = (0.5 * terms["sitting"] + 0.5 * terms["on_chair"]) * terms["upright"] * terms["posture"]
+    return terms["small_control"] * sit * terms["dont_move"], terms
+
+
+def chair_scene(free: bool) -> Callable[[mujoco.MjSpec], None]:
+    def scene(spec: mujoco.MjSpec) -> None:
+        """HumanoidBench's chair behind the robot: a 0.42 m seat block 0.475 m high and a heavy backrest (fixed, or free)."""
+        floor(spec)
+        chair = spec.worldbody.add_body(name="chair", pos=[-0.25, 0, 0])
+        if free:
+            chair.add_freejoint()
+        seat = chair.add_geom(
+            name="chair_seat", type=mujoco.mjtGeom.mjGEOM_BOX, pos=[0, 0, 0.2375], size=[0.21, 0.21, 0.2375]
+        )
+        seat.density = 1250
+        back = chair.add_geom(
+            name="chair_back", type=mujoco.mjtGeom.mjGEOM_BOX, pos=[-0.23, 0, 0.65], size=[0.02, 0.21, 0.2]
+        )
+        back.density = 13900
+
+    return scene
+
+
+def randomise_start(qpos: np.ndarray, rng: np.random.Generator) -> None:
+    """sit_hard: the robot starts at x in [0.2, 0.4], y in [-0.15, 0.15], turned by up to 1.8 rad."""
+    qpos[0], qpos[1] = rng.uniform(0.2, 0.4), rng.uniform(-0.15, 0.15)
+    yaw = rng.uniform(-1.8, 1.8)
+    qpos[3:7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+
+
+SIT_TERMS = ("small_control", "sitting", "on_chair", "upright", "posture", "dont_move")
+BALANCE_TERMS = ("small_control", "standing", "upright", "dont_move")
 
 LOCOMOTION_TERMS = ("small_control", "standing", "upright", "move")
 
@@ -211,4 +313,20 @@ TASKS: dict[str, Task] = {
     "stair": Task("stair", stair_reward, torso_tilted, stairs, 700.0, LOCOMOTION_TERMS),
     "hurdle": Task("hurdle", hurdle_reward, pelvis_below(0.2), hurdles, 700.0, (*LOCOMOTION_TERMS, "wall_discount")),
     "pole": Task("pole", pole_reward, pelvis_below(0.5), poles, 700.0, (*LOCOMOTION_TERMS, "pole_discount")),
+    "balance_simple": Task(
+        "balance_simple",
+        balance_reward,
+        balance_terminated,
+        balance_scene(False),
+        800.0,
+        BALANCE_TERMS,
+        (-0.1, 0.0, 1.38),
+    ),
+    "balance_hard": Task(
+        "balance_hard", balance_reward, balance_terminated, balance_scene(True), 800.0, BALANCE_TERMS, (-0.1, 0.0, 1.38)
+    ),
+    "sit_simple": Task("sit_simple", sit_reward, pelvis_below(0.5), chair_scene(False), 750.0, SIT_TERMS),
+    "sit_hard": Task(
+        "sit_hard", sit_reward, pelvis_below(0.5), chair_scene(True), 750.0, SIT_TERMS, randomise=randomise_start
+    ),
 }
