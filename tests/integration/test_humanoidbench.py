@@ -132,7 +132,7 @@ def test_tdmpc2_trains_on_the_suite(tmp_path, task: str) -> None:  # noqa: ANN00
             "run_dir": str(tmp_path / "run"),
         },
     )
-    assert cfg.sam.rho == 1.25e-3  # the paper's HumanoidBench radius
+    assert cfg.sam.rho == 1.25e-3 and cfg.buffer_size == 3_000_000  # the paper's radius, HumanoidBench's buffer
     run_dir = train(cfg)
     with (run_dir / "train.csv").open() as f:
         rows = list(csv.DictReader(f))

@@ -61,7 +61,9 @@ class TDMPC2Config(RunConfig):
     discount_denom: float = option(5.0, "discount = (L/denom - 1) / (L/denom) for episode length L")
     discount_min: float = option(0.95, "lower clip of the discount")
     discount_max: float = option(0.995, "upper clip of the discount")
-    buffer_size: int = option(1_000_000, "replay capacity in steps (min with steps)")
+    buffer_size: int = option(
+        -1, "replay capacity in steps (min with steps); -1: the suite's (HumanoidBench's baseline: 3M; else 1M)"
+    )
     seed_steps: int = option(-1, "random-action steps before learning; -1: max(1000, 5 x episode length)")
     # planning
     mpc: bool = option(True, "plan with MPPI; false acts with the policy prior")
@@ -105,6 +107,10 @@ class TDMPC2Config(RunConfig):
         choose("episodic", str(self.episodic).lower(), ["auto", "true", "false"])
         if self.sam.rho < 0:
             self.sam.rho = paper_rho(self.task)
+        if self.buffer_size == -1:
+            self.buffer_size = 3_000_000 if self.task.startswith("humanoidbench/") else 1_000_000
+        elif self.buffer_size < 1:
+            raise ConfigError(f"buffer_size must be >= 1 or -1 (the suite's), got {self.buffer_size!r}")
         if self.latent_dim % self.simnorm_dim:
             raise ConfigError(f"latent_dim {self.latent_dim} must be a multiple of simnorm_dim {self.simnorm_dim}")
         if self.num_q < 2:
