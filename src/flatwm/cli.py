@@ -102,6 +102,37 @@ BENCH_KEYS = {
 }
 
 
+def cmd_render(overrides: Sequence[str]) -> int:
+    import numpy as np
+
+    from flatwm.envs import make
+
+    values = parse_overrides(overrides)
+    allowed = {"task", "out", "seed", "steps", "width", "height"}
+    bad = set(values) - allowed
+    if bad or "task" not in values:
+        raise ConfigError(f"flatwm render takes task=... and {sorted(allowed - {'task'})}, got {sorted(values)}")
+    env = make(str(values["task"]), int(values.get("seed", 0)))
+    if not hasattr(env, "render"):
+        env.close()
+        raise ConfigError(f"{env.name} has no renderer; flatwm render draws the humanoidbench/ tasks")
+    try:
+        env.reset()
+        rng = np.random.default_rng(int(values.get("seed", 0)))
+        for _ in range(int(values.get("steps", 0))):  # random actions first, to show a moving robot
+            env.step(rng.uniform(-1, 1, env.action_dim))
+        frame = env.render(int(values.get("width", 640)), int(values.get("height", 480)))
+    finally:
+        env.close()
+    import matplotlib.pyplot as plt
+
+    out = Path(str(values.get("out", "frame.png")))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    plt.imsave(out, frame)
+    print(f"wrote {out} ({frame.shape[1]}x{frame.shape[0]})")
+    return 0
+
+
 def cmd_bench(overrides: Sequence[str]) -> int:
     from flatwm import bench
 
@@ -232,6 +263,10 @@ COMMANDS = {
     "train": (cmd_train, "train an agent: flatwm train agent=tdmpc2 task=dmc/dog-run [key=value ...]"),
     "eval": (cmd_eval, "evaluate a checkpoint: flatwm eval checkpoint=PATH [eval_episodes=N seed=S]"),
     "describe": (cmd_describe, "print shapes and parameter counts: flatwm describe agent=tdmpc2 task=dmc/dog-run"),
+    "render": (
+        cmd_render,
+        "draw a task's scene: flatwm render task=humanoidbench/h1hand-walk out=frame.png [steps=N seed=S]",
+    ),
     "bench": (
         cmd_bench,
         "time updates (SAM off/on) and act(): flatwm bench tdmpc2 [task=dmc/dog-run repeats=20 out=PATH] | "

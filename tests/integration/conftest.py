@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import os
+
+# MuJoCo picks its GL backend when it is first imported: software EGL, as flatwm's suites use
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 # model_size 1 narrowed, MPPI and batches shrunk; seeding one 500-step episode, as few as training allows
 TINY_TDMPC2 = {
     "model_size": 1,

@@ -187,3 +187,18 @@ def test_sit_terms_and_the_hard_start() -> None:
     hard = make("humanoidbench/h1-sit_hard", 0)
     starts = [hard.reset()[:2].numpy() for _ in range(5)]
     assert all(0.2 <= x <= 0.4 and -0.15 <= y <= 0.15 for x, y in starts) and len({float(x) for x, _ in starts}) == 5
+
+
+def test_render_a_frame_offscreen(tmp_path) -> None:  # noqa: ANN001
+    pytest.importorskip("matplotlib")
+    from flatwm.cli import main
+
+    env = make("humanoidbench/h1-stand", 0)
+    env.reset()
+    frame = env.render(64, 48)
+    assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8 and frame.std() > 5  # a scene, not a blank
+    env.close()
+    out = tmp_path / "frame.png"
+    assert main(["render", "task=humanoidbench/h1hand-walk", f"out={out}", "width=80", "height=60"]) == 0
+    assert out.stat().st_size > 0
+    assert main(["render", "task=dmc/cartpole-swingup"]) == 2  # no renderer for that suite

@@ -64,6 +64,7 @@ class HumanoidBenchEnv:
             self.qpos0[self.model.jnt_qposadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, joint)]] = value
         self._rng = np.random.default_rng(seed)
         self._t, self._return = 0, 0.0
+        self._renderer: mujoco.Renderer | None = None
 
     def _obs(self) -> Tensor:
         return torch.from_numpy(np.concatenate([self.data.qpos, self.data.qvel]).astype(np.float32))
@@ -94,6 +95,17 @@ class HumanoidBenchEnv:
         info = {**terms, "terminated": float(terminated), "success": float(self._return >= self.task.success_bar)}
         return self._obs(), reward, terminated or self._t >= self.max_episode_steps, info
 
+    def render(self, width: int = 640, height: int = 480) -> np.ndarray:
+        """An RGB frame (height, width, 3) from a camera that follows the pelvis (MUJOCO_GL=egl
+        renders without a display, in software where there is no GPU)."""
+        if self._renderer is None or self._renderer.width != width or self._renderer.height != height:
+            self._renderer = mujoco.Renderer(self.model, height=height, width=width)
+        camera = mujoco.MjvCamera()
+        camera.lookat[:] = self.data.body("pelvis").xpos
+        camera.distance, camera.elevation, camera.azimuth = 3.5, -15.0, 150.0
+        self._renderer.update_scene(self.data, camera=camera)
+        return self._renderer.render()
+
     def describe(self) -> dict[str, Any]:
         m = self.model
         names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_ACTUATOR, i) for i in range(m.nu)]
@@ -115,4 +127,6 @@ class HumanoidBenchEnv:
         self._rng.bit_generator.state = state
 
     def close(self) -> None:
-        pass
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
