@@ -66,6 +66,27 @@ def _filled_buffer(obs_dim: int, act_dim: int, cfg: TDMPC2Config, episodes: int 
     return buf
 
 
+def _prepare(threads: int, device: str) -> torch.device:
+    """Threads, and on CPU the allocator setting training uses; the device to time on."""
+    if threads > 0:
+        torch.set_num_threads(threads)
+    dev = torch.device(device)
+    if dev.type == "cpu":
+        keep_freed_memory()
+    return dev
+
+
+def _machine(dev: torch.device) -> dict[str, Any]:
+    return {
+        "flatwm": flatwm.__version__,
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "device": str(dev),
+        "threads": torch.get_num_threads(),
+    }
+
+
 def time_interleaved(cases: dict[str, Callable[[], Any]], repeats: int, warmup: int = 3) -> dict[str, dict[str, float]]:
     """Run every case once per round, ``warmup`` rounds untimed then ``repeats`` timed; per case
     the median, min and max seconds."""
@@ -93,12 +114,8 @@ def bench_tdmpc2(
     rho: float = 2.5e-5,
     compile: bool = False,
 ) -> dict[str, Any]:
-    if threads > 0:
-        torch.set_num_threads(threads)
-    if torch.device(device).type == "cpu":
-        keep_freed_memory()  # as training does
+    dev = _prepare(threads, device)
     obs_dim, act_dim = _shapes(task)
-    dev = torch.device(device)
     base_cfg = build(
         TDMPC2Config,
         {"task": task, "model_size": model_size, "batch_size": batch_size, "sam.rho": 0.0, "compile": compile},
@@ -123,12 +140,7 @@ def bench_tdmpc2(
     off = timed["update_off"]["median_s"]
     return {
         "benchmark": "tdmpc2",
-        "flatwm": flatwm.__version__,
-        "torch": torch.__version__,
-        "python": platform.python_version(),
-        "machine": platform.machine(),
-        "device": str(dev),
-        "threads": torch.get_num_threads(),
+        **_machine(dev),
         "task": task,
         "obs_dim": obs_dim,
         "action_dim": act_dim,
@@ -158,11 +170,7 @@ def bench_twister(
     from flatwm.agents.twister import TwisterAgent, TwisterConfig
     from flatwm.buffers import StreamBuffer
 
-    if threads > 0:
-        torch.set_num_threads(threads)
-    dev = torch.device(device)
-    if dev.type == "cpu":
-        keep_freed_memory()  # as training does
+    dev = _prepare(threads, device)
     num_actions, obs_shape = 6, (3, 64, 64)
     try:
         from flatwm.envs import make
@@ -174,12 +182,7 @@ def bench_twister(
         pass
     out: dict[str, Any] = {
         "benchmark": "twister",
-        "flatwm": flatwm.__version__,
-        "torch": torch.__version__,
-        "python": platform.python_version(),
-        "machine": platform.machine(),
-        "device": str(dev),
-        "threads": torch.get_num_threads(),
+        **_machine(dev),
         "task": task,
         "sam_rho": rho,
         "repeats": repeats,

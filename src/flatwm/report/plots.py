@@ -13,10 +13,7 @@ from flatwm.report.stats import sem
 
 def learning_curves(records: list[RunRecord], path: Path) -> Path:
     """Mean evaluation return per task and method over the steps all its seeds reached, with SEM bands."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     tasks = sorted({r.task for r in records})
     fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.2), squeeze=False)

@@ -9,6 +9,7 @@ import csv
 import json
 import math
 from collections import defaultdict
+from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -36,6 +37,14 @@ def _last_common(runs: list[RunRecord]) -> int | None:
 def _spread(values: list[float]) -> str:
     s = sem(values)
     return f"{np.mean(values):.1f} ± {s:.1f}" if math.isfinite(s) else f"{np.mean(values):.1f} (one seed)"
+
+
+def _figure(alt: str, draw: Callable[[], Path]) -> str:
+    """A Markdown image line for the figure ``draw`` writes, or why there is none."""
+    try:
+        return f"\n![{alt}]({draw().name})"
+    except ImportError:
+        return "\n(no figure: matplotlib is not installed; pip install 'flatwm[report]')"
 
 
 def _target(r: RunRecord) -> str:
@@ -85,12 +94,11 @@ def radius_section(records: list[RunRecord], out: Path | None) -> str:
             f"{f'{ref[0]} ± {ref[1]}' if ref else '—'} |"
         )
     if out is not None:
-        try:
-            from flatwm.report.plots import return_vs_radius
+        from flatwm.report import plots
 
-            lines.append(f"\n![return against the radius]({return_vs_radius(rows, out / 'return_vs_radius.png').name})")
-        except ImportError:
-            lines.append("\n(no figure: matplotlib is not installed)")
+        lines.append(
+            _figure("return against the radius", lambda: plots.return_vs_radius(rows, out / "return_vs_radius.png"))
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -192,12 +200,9 @@ def value_error_section(records: list[RunRecord], out: Path | None) -> str:
         per_run = [float(np.mean([v["abs_error"] for v in r.value_errors if int(v["step"]) == at])) for r in runs]
         lines.append(f"| {task} | {method} | {at} | {len(runs)} | {_spread(per_run)} |")
     if out is not None:
-        try:
-            from flatwm.report.plots import value_error_figure
+        from flatwm.report import plots
 
-            lines.append(f"\n![value error]({value_error_figure(with_values, out / 'value_error.png').name})")
-        except ImportError:
-            lines.append("\n(no figure: matplotlib is not installed)")
+        lines.append(_figure("value error", lambda: plots.value_error_figure(with_values, out / "value_error.png")))
     return "\n".join(lines) + "\n"
 
 

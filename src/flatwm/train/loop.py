@@ -150,6 +150,47 @@ def evaluate(agent: Agent, env: Env, episodes: int, discount: float) -> tuple[di
     return summary, values
 
 
+def save_loop(trainer: Any) -> None:
+    """Checkpoint a training loop (``Trainer`` or ``StreamTrainer``): agent, replay, the loop's
+    state, every random generator and the log lengths, so that a resume continues bit for bit."""
+    loop = dataclasses.asdict(trainer.state)
+    loop["elapsed"] = trainer._elapsed()
+    checkpoint.save(
+        trainer.checkpoint_path,
+        {
+            "flatwm": __version__,
+            "config": to_dict(trainer.cfg),
+            "agent": trainer.agent.state_dict(),
+            "buffer": trainer.buffer.state_dict() if trainer.cfg.save_buffer else None,
+            "loop": loop,
+            "rng": {
+                "global": global_rng_state(),
+                "loop": trainer.rng.bit_generator.state,
+                "env": trainer.env.rng_state(),
+            },
+            "logs": trainer.logger.counts(),
+        },
+    )
+
+
+def restore_loop(trainer: Any, state_cls: type) -> Any:
+    """Load ``trainer``'s checkpoint into it; returns the loop state (an instance of ``state_cls``)."""
+    state = checkpoint.load(trainer.checkpoint_path)
+    checkpoint.refuse_changed_config(state["config"], to_dict(trainer.cfg))
+    if state["buffer"] is None and not state["loop"]["complete"]:
+        raise ValueError(
+            f"{trainer.checkpoint_path} holds no replay buffer (save_buffer=false): it cannot be resumed exactly"
+        )
+    trainer.agent.load_state_dict(state["agent"])
+    if state["buffer"] is not None:
+        trainer.buffer.load_state_dict(state["buffer"])
+    set_global_rng_state(state["rng"]["global"])
+    trainer.rng.bit_generator.state = state["rng"]["loop"]
+    trainer.env.set_rng_state(state["rng"]["env"])
+    trainer.logger.truncate(state["logs"])
+    return state_cls(**state["loop"])
+
+
 class Trainer:
     def __init__(self, cfg: Any, env: Env, agent: Agent, run_dir: Path, device: torch.device) -> None:
         self.cfg, self.env, self.agent, self.run_dir, self.device = cfg, env, agent, run_dir, device
@@ -184,41 +225,10 @@ class Trainer:
         return self.run_dir / checkpoint.CHECKPOINT
 
     def save(self) -> None:
-        s = self.state
-        loop = dataclasses.asdict(s)
-        loop["elapsed"] = self._elapsed()
-        checkpoint.save(
-            self.checkpoint_path,
-            {
-                "flatwm": __version__,
-                "config": to_dict(self.cfg),
-                "agent": self.agent.state_dict(),
-                "buffer": self.buffer.state_dict() if self.cfg.save_buffer else None,
-                "loop": loop,
-                "rng": {
-                    "global": global_rng_state(),
-                    "loop": self.rng.bit_generator.state,
-                    "env": self.env.rng_state(),
-                },
-                "logs": self.logger.counts(),
-            },
-        )
+        save_loop(self)
 
     def restore(self) -> None:
-        state = checkpoint.load(self.checkpoint_path)
-        checkpoint.refuse_changed_config(state["config"], to_dict(self.cfg))
-        self.agent.load_state_dict(state["agent"])
-        if state["buffer"] is not None:
-            self.buffer.load_state_dict(state["buffer"])
-        elif not state["loop"]["complete"]:
-            raise ValueError(
-                f"{self.checkpoint_path} holds no replay buffer (save_buffer=false): it cannot be resumed exactly"
-            )
-        self.state = LoopState(**state["loop"])
-        set_global_rng_state(state["rng"]["global"])
-        self.rng.bit_generator.state = state["rng"]["loop"]
-        self.env.set_rng_state(state["rng"]["env"])
-        self.logger.truncate(state["logs"])
+        self.state = restore_loop(self, LoopState)
 
     def _elapsed(self) -> float:
         return self.state.elapsed + time.perf_counter() - self._started

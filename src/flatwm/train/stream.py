@@ -12,7 +12,6 @@ random generator and the emulator's state.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,13 +21,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from flatwm import __version__
 from flatwm.buffers import StreamBuffer
 from flatwm.config import to_dict
 from flatwm.train import checkpoint
 from flatwm.train.logging import RunLogger
-from flatwm.train.loop import evaluate
-from flatwm.train.seeding import global_rng_state, set_global_rng_state
+from flatwm.train.loop import evaluate, restore_loop, save_loop
 
 
 @dataclass
@@ -74,40 +71,10 @@ class StreamTrainer:
         return self.state.elapsed + time.perf_counter() - self._started
 
     def save(self) -> None:
-        loop = dataclasses.asdict(self.state)
-        loop["elapsed"] = self._elapsed()
-        checkpoint.save(
-            self.checkpoint_path,
-            {
-                "flatwm": __version__,
-                "config": to_dict(self.cfg),
-                "agent": self.agent.state_dict(),
-                "buffer": self.buffer.state_dict() if self.cfg.save_buffer else None,
-                "loop": loop,
-                "rng": {
-                    "global": global_rng_state(),
-                    "loop": self.rng.bit_generator.state,
-                    "env": self.env.rng_state(),
-                },
-                "logs": self.logger.counts(),
-            },
-        )
+        save_loop(self)
 
     def restore(self) -> None:
-        state = checkpoint.load(self.checkpoint_path)
-        checkpoint.refuse_changed_config(state["config"], to_dict(self.cfg))
-        if state["buffer"] is None and not state["loop"]["complete"]:
-            raise ValueError(
-                f"{self.checkpoint_path} holds no replay buffer (save_buffer=false): it cannot be resumed exactly"
-            )
-        self.agent.load_state_dict(state["agent"])
-        if state["buffer"] is not None:
-            self.buffer.load_state_dict(state["buffer"])
-        self.state = StreamState(**state["loop"])
-        set_global_rng_state(state["rng"]["global"])
-        self.rng.bit_generator.state = state["rng"]["loop"]
-        self.env.set_rng_state(state["rng"]["env"])
-        self.logger.truncate(state["logs"])
+        self.state = restore_loop(self, StreamState)
 
     def _common(self) -> dict[str, float]:
         elapsed = self._elapsed()
