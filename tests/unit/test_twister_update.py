@@ -78,6 +78,10 @@ def test_sam_on_the_tssm_changes_only_the_gradients_of_the_dynamics_kl() -> None
     # the dynamics KL at the perturbed TSSM reaches the TSSM and, through the posteriors it reads,
     # the encoder; decoder, heads and CPC keep their plain gradients
     assert {n.split(".")[0] for n in changed} == {"dynamics", "encoder"}, sorted(changed)[:5]
+    # as rho goes to 0 the encoder's gradient returns to the plain one: the perturbed KL still
+    # reaches the encoder through the posteriors (it would lose that term if they were detached)
+    tiny = grads_after_objective("dynamics", 1e-9)
+    assert all(torch.allclose(plain[n], tiny[n], rtol=1e-4, atol=1e-5) for n in plain if n.startswith("encoder."))
     # the learned initial state and the mixer feed the KL too: the whole TSSM moves
     assert any(n.startswith("dynamics.transformer") for n in changed)
     assert any(n.startswith("dynamics.prior") for n in changed)

@@ -306,7 +306,7 @@ class TwisterAgent:
         tssm = {k.removeprefix("dynamics."): v for k, v in params.items()}
         with replayed(aux["observe_rng"]), self._autocast():  # the same dropout masks
             _, prior_logp, _ = functional_call(
-                self.model.dynamics, tssm, (aux["z"], batch["action"], batch["is_first"])
+                self.model.dynamics, tssm, (aux["z_live"], batch["action"], batch["is_first"])
             )
         return categorical_kl(aux["post_logp"], prior_logp.float()).clamp(min=1.0).mean()
 
