@@ -150,6 +150,21 @@ def evaluate(agent: Agent, env: Env, episodes: int, discount: float) -> tuple[di
     return summary, values
 
 
+def open_logger(cfg: Any, run_dir: Path) -> RunLogger:
+    """The run's CSV (and TensorBoard) logs, with W&B when ``cfg.enable_wandb`` (one W&B run per
+    run directory and seed, so a resumed run continues the same one)."""
+    wandb = None
+    if cfg.enable_wandb:
+        wandb = {
+            "project": cfg.wandb_project,
+            "entity": cfg.wandb_entity,
+            "name": run_dir.name,
+            "config": to_dict(cfg),
+            "id": f"{run_dir.name}-{cfg.seed}",
+        }
+    return RunLogger(run_dir, wandb, resume=cfg.resume)
+
+
 def save_loop(trainer: Any) -> None:
     """Checkpoint a training loop (``Trainer`` or ``StreamTrainer``): agent, replay, the loop's
     state, every random generator and the log lengths, so that a resume continues bit for bit."""
@@ -206,16 +221,7 @@ class Trainer:
         self.buffer = EpisodeBuffer(capacity, cfg.horizon, cfg.batch_size)
         self.rng = np.random.default_rng(cfg.seed)
         self.state = LoopState(next_checkpoint=cfg.checkpoint_freq)
-        wandb = None
-        if cfg.enable_wandb:
-            wandb = {
-                "project": cfg.wandb_project,
-                "entity": cfg.wandb_entity,
-                "name": run_dir.name,
-                "config": to_dict(cfg),
-                "id": f"{run_dir.name}-{cfg.seed}",
-            }
-        self.logger = RunLogger(run_dir, wandb, resume=cfg.resume)
+        self.logger = open_logger(cfg, run_dir)
         self._started = time.perf_counter()
 
     # ---- checkpoints ----------------------------------------------------------------------

@@ -22,10 +22,8 @@ import torch
 from torch import Tensor
 
 from flatwm.buffers import StreamBuffer
-from flatwm.config import to_dict
 from flatwm.train import checkpoint
-from flatwm.train.logging import RunLogger
-from flatwm.train.loop import evaluate, restore_loop, save_loop
+from flatwm.train.loop import evaluate, open_logger, restore_loop, save_loop
 
 
 @dataclass
@@ -52,15 +50,7 @@ class StreamTrainer:
         self.buffer = StreamBuffer(capacity, cfg.seq_len, tuple(env.obs_shape), env.action_dim)
         self.rng = np.random.default_rng(cfg.seed)
         self.state = StreamState(next_checkpoint=cfg.checkpoint_freq)
-        wandb = None
-        if cfg.enable_wandb:
-            wandb = {
-                "project": cfg.wandb_project,
-                "entity": cfg.wandb_entity,
-                "name": run_dir.name,
-                "config": to_dict(cfg),
-            }
-        self.logger = RunLogger(run_dir, wandb, resume=cfg.resume)
+        self.logger = open_logger(cfg, run_dir)
         self._started = time.perf_counter()
 
     @property
