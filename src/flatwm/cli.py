@@ -53,6 +53,7 @@ def cmd_eval(overrides: Sequence[str]) -> int:
     from flatwm.train import checkpoint
     from flatwm.train.loop import evaluate
     from flatwm.train.run import setup
+    from flatwm.train.video import check_can_record
 
     values = parse_overrides(overrides)
     if "checkpoint" not in values:
@@ -62,16 +63,21 @@ def cmd_eval(overrides: Sequence[str]) -> int:
     state = checkpoint.load(path)
     saved = dict(state["config"])
     module = agent_module(saved["agent"])
+    video = Path(str(values.pop("video"))) if "video" in values else None
     allowed = {"eval_episodes", "seed", "device", "threads"}
     bad = set(values) - allowed
     if bad:
-        raise ConfigError(f"flatwm eval accepts {sorted(allowed)} besides checkpoint=, got {sorted(bad)}")
+        raise ConfigError(f"flatwm eval accepts {sorted(allowed | {'video'})} besides checkpoint=, got {sorted(bad)}")
     saved.update(values)
     cfg = from_dict(module.Config, saved)
     env, agent, _ = setup(cfg)
-    agent.load_state_dict(state["agent"])
-    summary, values_rows = evaluate(agent, env, cfg.eval_episodes, agent.discount)
-    env.close()
+    try:
+        if video is not None:
+            check_can_record(env)
+        agent.load_state_dict(state["agent"])
+        summary, values_rows = evaluate(agent, env, cfg.eval_episodes, agent.discount, video)
+    finally:
+        env.close()
     print(
         json.dumps(
             {"checkpoint": str(path), "step": state["loop"]["step"], **summary, "value_error": values_rows}, indent=2
@@ -85,7 +91,7 @@ def cmd_describe(overrides: Sequence[str]) -> int:
     from flatwm.envs import make
 
     cfg = _config(overrides)
-    env = make(cfg.task, cfg.seed)
+    env = make(cfg.task, cfg.seed, cfg.env_import)
     try:
         described = agent_module(cfg.agent).describe(cfg, env)
         if hasattr(env, "describe"):  # the environment's own account: dims, actuators, reward terms
@@ -115,7 +121,7 @@ def cmd_render(overrides: Sequence[str]) -> int:
     env = make(str(values["task"]), int(values.get("seed", 0)))
     if not hasattr(env, "render"):
         env.close()
-        raise ConfigError(f"{env.name} has no renderer; flatwm render draws the humanoidbench/ tasks")
+        raise ConfigError(f"{env.name} has no renderer; flatwm render draws the dmc/, atari/ and humanoidbench/ tasks")
     try:
         env.reset()
         rng = np.random.default_rng(int(values.get("seed", 0)))
@@ -261,7 +267,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 COMMANDS = {
     "train": (cmd_train, "train an agent: flatwm train agent=tdmpc2 task=dmc/dog-run [key=value ...]"),
-    "eval": (cmd_eval, "evaluate a checkpoint: flatwm eval checkpoint=PATH [eval_episodes=N seed=S]"),
+    "eval": (cmd_eval, "evaluate a checkpoint: flatwm eval checkpoint=PATH [eval_episodes=N seed=S video=OUT.mp4]"),
     "describe": (cmd_describe, "print shapes and parameter counts: flatwm describe agent=tdmpc2 task=dmc/dog-run"),
     "render": (
         cmd_render,

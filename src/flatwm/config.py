@@ -35,6 +35,10 @@ def option(default: Any, help: str, **kwargs: Any) -> Any:
     return dataclasses.field(default=default, metadata={"help": help}, **kwargs)
 
 
+# ``import`` is a Python keyword, so the key users type as ``env.import=`` is stored as ``env_import``
+KEY_SPELLINGS = {"env.import": "env_import"}
+
+
 def parse_overrides(args: Iterable[str]) -> dict[str, Any]:
     """``["a=1", "sam.rho=1e-3"]`` -> ``{"a": 1, "sam.rho": 0.001}`` (values parsed as YAML)."""
     out: dict[str, Any] = {}
@@ -42,7 +46,8 @@ def parse_overrides(args: Iterable[str]) -> dict[str, Any]:
         key, sep, value = arg.partition("=")
         if not sep or not key:
             raise ConfigError(f"expected key=value, got {arg!r}")
-        out[key.strip()] = OmegaConf.from_dotlist([f"v={value}"])["v"] if value != "" else ""
+        key = KEY_SPELLINGS.get(key.strip(), key.strip())
+        out[key] = OmegaConf.from_dotlist([f"v={value}"])["v"] if value != "" else ""
     return out
 
 
@@ -142,10 +147,18 @@ class RunConfig:
 
     agent: str = option("tdmpc2", "which agent to train")
     task: str = option("dmc/dog-run", "<suite>/<name>, e.g. dmc/dog-run, gym/Pendulum-v1")
+    env_import: str = option(
+        "",
+        "modules to import before the environment is made, comma-separated (typed env.import=...), "
+        "e.g. humanoid_bench to register the official HumanoidBench ids for task=gym/h1hand-walk-v0",
+    )
     seed: int = option(1, "random seed (environment, weights, replay, planning)")
     steps: int = option(10_000_000, "environment steps (agent decisions) to train for")
     eval_freq: int = option(50_000, "evaluate every this many steps (at the next episode boundary)")
     eval_episodes: int = option(10, "episodes per evaluation")
+    save_video: bool = option(
+        False, "write each evaluation's first episode to <run_dir>/videos/step_<N>.mp4 (dmc, atari, humanoidbench)"
+    )
     exp_name: str = option("default", "experiment name, part of the default run directory")
     run_dir: str = option("", "where the run writes everything; default runs/<agent>/<task>/<seed>/<exp_name>")
     checkpoint_freq: int = option(

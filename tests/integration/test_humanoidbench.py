@@ -96,6 +96,36 @@ def test_the_left_hand_mirrors_the_right() -> None:
             )
 
 
+def test_hands_are_mounted_where_humanoidbench_mounts_them() -> None:
+    """HumanoidBench: a frame at (0.169, 0, -0.02912) on the elbow link turned by (0, 1, 0, 1)/sqrt(2),
+    the wrist 0.15301 along its z and 0.01 along its x, turned 90 degrees about z: the wrist sits at
+    (0.32201, 0, -0.01912), fingers along the forearm, thumbs outwards, and nothing touches the arm."""
+    env = make("humanoidbench/h1hand-stand", 0)
+    m, d = env.model, env.data
+
+    def body(name: str) -> int:
+        return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
+
+    def rotate(quat: np.ndarray, v: list[float]) -> np.ndarray:
+        out = np.zeros(3)
+        mujoco.mju_rotVecQuat(out, np.asarray(v, float), quat)
+        return out
+
+    for side, outwards in (("rh", -1.0), ("lh", 1.0)):
+        wrist = body(f"{side}_robot0:wrist")
+        assert np.allclose(m.body_pos[wrist], [0.32201, 0.0, -0.01912])
+        assert np.allclose(rotate(m.body_quat[wrist], [0, 0, 1]), [1, 0, 0], atol=1e-9)  # fingers forward
+        assert np.allclose(rotate(m.body_quat[wrist], [1, 0, 0]), [0, outwards, 0], atol=1e-9)  # thumb out
+    env.reset()
+    mujoco.mj_forward(m, d)
+    hands = {i for i in range(m.nbody) if mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, i)[:3] in ("rh_", "lh_")}
+    touching = [c for c in d.contact[: d.ncon] if {m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]} & hands]
+    assert not touching  # at the keyframe only the feet touch anything
+    for side, outwards in (("rh", -1.0), ("lh", 1.0)):  # in the world too, each thumb is outboard of its palm
+        thumb, palm = d.body(f"{side}_robot0:thbase").xpos, d.body(f"{side}_robot0:palm").xpos
+        assert outwards * (thumb[1] - palm[1]) > 0.01
+
+
 def test_seeded_resets_and_steps_repeat() -> None:
     def play(seed: int) -> list[torch.Tensor]:
         env = make("humanoidbench/h1hand-run", seed)
@@ -201,4 +231,5 @@ def test_render_a_frame_offscreen(tmp_path) -> None:  # noqa: ANN001
     out = tmp_path / "frame.png"
     assert main(["render", "task=humanoidbench/h1hand-walk", f"out={out}", "width=80", "height=60"]) == 0
     assert out.stat().st_size > 0
-    assert main(["render", "task=dmc/cartpole-swingup"]) == 2  # no renderer for that suite
+    assert main(["render", "task=gym/Pendulum-v1", f"out={tmp_path / 'none.png'}"]) == 2  # no renderer there
+    assert not (tmp_path / "none.png").exists()

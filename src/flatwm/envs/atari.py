@@ -58,6 +58,7 @@ class AtariEnv:
         self.obs_shape = (3, image_size, image_size)
         self.obs_dim = int(np.prod(self.obs_shape))
         self.max_episode_steps = max_frames // frame_skip
+        self.render_fps = 60.0 / frame_skip  # the emulator runs at 60 frames per second
         self._rng = np.random.default_rng(seed)
         self._ale.reset(seed=int(self._rng.integers(2**31)))
         self._needs_reset = True
@@ -114,6 +115,13 @@ class AtariEnv:
         done = terminated or truncated
         self._needs_reset = done
         return self._obs(), float(reward), done, {"terminated": float(terminated), "success": 0.0}
+
+    def render(self, width: int = 160, height: int = 210) -> np.ndarray:
+        """The last emulator frame (the agent sees its max-pool with the one before), resized."""
+        frame = self._frames[0]
+        if frame.shape[:2] == (height, width):
+            return frame.copy()
+        return cv2.resize(frame, (width, height), interpolation=cv2.INTER_NEAREST)
 
     def human_normalised(self, score: float) -> float:
         return human_normalised(self.game, score)

@@ -47,6 +47,7 @@ class DMControlEnv:
         self.obs_dim = int(sum(np.prod(v.shape) for v in self._env.observation_spec().values()))
         self.action_dim = int(self._env.action_spec().shape[0])
         self.max_episode_steps = EPISODE_STEPS
+        self.render_fps = 1.0 / (ACTION_REPEAT * self._env.control_timestep())
         self._dtype = self._env.action_spec().dtype
         self._t = 0
 
@@ -69,6 +70,10 @@ class DMControlEnv:
         done = self._t >= self.max_episode_steps or step.last()
         return self._obs(step.observation), reward, done, {"terminated": 0.0, "success": 0.0}
 
+    def render(self, width: int = 320, height: int = 240) -> np.ndarray:
+        """An RGB frame (height, width, 3) from the task's first camera."""
+        return self._env.physics.render(height=height, width=width, camera_id=0)
+
     def rng_state(self) -> Any:
         return self._env.task.random.get_state()
 
@@ -76,6 +81,9 @@ class DMControlEnv:
         self._env.task.random.set_state(state)
 
     def close(self) -> None:
+        # frees the GL context with the physics now; left to the garbage collector at exit, it is
+        # torn down after EGL itself and prints tracebacks
+        self._env.physics.free()
         self._env.close()
 
 

@@ -56,7 +56,24 @@ def task_names(suite: str) -> list[str]:
     return [f"{suite}/{n}" for n in _module(suite).task_names()]
 
 
-def make(task: str, seed: int) -> Env:
+def import_modules(modules: str) -> None:
+    """Import each of the comma-separated ``modules``: packages that register environments on import
+    (``humanoid_bench`` registers the official HumanoidBench ids with Gymnasium)."""
+    for module in (m.strip() for m in modules.split(",")):
+        if not module:
+            continue
+        try:
+            importlib.import_module(module)
+        except ImportError as err:
+            raise ImportError(
+                f"env.import={modules!r}: cannot import {module!r} ({err}); install the package that provides it, "
+                "or leave env.import empty"
+            ) from err
+
+
+def make(task: str, seed: int, imports: str = "") -> Env:
+    """The environment ``task`` seeded with ``seed``, after importing the comma-separated ``imports``."""
+    import_modules(imports)
     suite, name = _split(task)
     module = _module(suite)
     known = module.task_names()

@@ -41,6 +41,7 @@ NOT_IN_ID = (
     "wandb_project",
     "wandb_entity",
     "exp_name",
+    "save_video",
 )
 SPEC_KEYS = {"name", "agent", "tasks", "seeds", "variants", "grid", "overrides"}
 

@@ -30,11 +30,12 @@ def load(path: Path, mmap: bool = False) -> dict[str, Any]:
 
 
 # what a resumed run may change: how it runs, not what it computes
-FREE_KEYS = ("resume", "progress", "device", "threads", "enable_wandb")
+FREE_KEYS = ("resume", "progress", "device", "threads", "enable_wandb", "save_video")
 
 
 def refuse_changed_config(saved: dict[str, Any], given: dict[str, Any]) -> None:
     """Refuse to resume a checkpoint with a config that differs from the one it was written with."""
-    changed = {k: (saved.get(k), v) for k, v in given.items() if k not in FREE_KEYS and saved.get(k) != v}
+    # a key the checkpoint lacks came into flatwm after it was written, so the run had its default
+    changed = {k: (saved[k], v) for k, v in given.items() if k not in FREE_KEYS and k in saved and saved[k] != v}
     if changed:
         raise ValueError(f"resume=true with a config that differs from the checkpoint's: {changed} (saved, given)")

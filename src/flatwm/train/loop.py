@@ -33,6 +33,7 @@ from flatwm.envs import Env
 from flatwm.train import checkpoint
 from flatwm.train.logging import RunLogger
 from flatwm.train.seeding import global_rng_state, set_global_rng_state
+from flatwm.train.video import write_mp4
 
 
 class Agent(Protocol):
@@ -121,19 +122,27 @@ def _entry(obs: Tensor, action: Tensor, reward: float, terminated: float) -> dic
     }
 
 
-def evaluate(agent: Agent, env: Env, episodes: int, discount: float) -> tuple[dict[str, float], list[dict[str, float]]]:
-    """Greedy episodes; also each episode's V-hat(s0) against its discounted return."""
+def evaluate(
+    agent: Agent, env: Env, episodes: int, discount: float, video: Path | None = None
+) -> tuple[dict[str, float], list[dict[str, float]]]:
+    """Greedy episodes; also each episode's V-hat(s0) against its discounted return. With ``video``,
+    the first episode is rendered and written there as an MP4."""
     returns, successes, lengths, values = [], [], [], []
     for i in range(episodes):
         obs, done, ret, mc, scale, t = env.reset(), False, 0.0, 0.0, 1.0, 0
+        frames = [env.render()] if video is not None and i == 0 else None  # type: ignore[attr-defined]
         v_hat = agent.value_estimate(obs)
         info: dict[str, float] = {}
         while not done:
             obs, reward, done, info = env.step(agent.act(obs, t0=t == 0, eval_mode=True))
+            if frames is not None:
+                frames.append(env.render())  # type: ignore[attr-defined]
             ret += reward
             mc += scale * reward
             scale *= discount
             t += 1
+        if frames is not None and video is not None:
+            write_mp4(frames, video, env.render_fps)  # type: ignore[attr-defined]
         returns.append(ret)
         successes.append(info.get("success", 0.0))
         lengths.append(t)
@@ -148,6 +157,20 @@ def evaluate(agent: Agent, env: Env, episodes: int, discount: float) -> tuple[di
     if hasattr(env, "human_normalised"):  # Atari: the human-normalised score of the mean return
         summary["episode_hns"] = float(env.human_normalised(summary["episode_reward"]))
     return summary, values
+
+
+def evaluate_and_log(trainer: Any, bar: Any) -> None:
+    """Evaluate a training loop's agent (``Trainer`` or ``StreamTrainer``) now, log the summary to
+    ``eval.csv`` and each episode's values to ``value_error.csv``, and write the video if asked."""
+    cfg, step = trainer.cfg, trainer.state.step
+    video = trainer.run_dir / "videos" / f"step_{step}.mp4" if cfg.save_video else None
+    summary, values = evaluate(trainer.agent, trainer.env, cfg.eval_episodes, trainer.agent.discount, video)
+    trainer.logger.log("eval", {**trainer._common(), **summary, "seed": cfg.seed})
+    for row in values:
+        trainer.logger.log("value_error", {"step": step, **row})
+    bar.write(
+        f"eval  step {step:>8d}  return {summary['episode_reward']:9.2f}  |V - V-hat| {summary['value_abs_error']:8.2f}"
+    )
 
 
 def open_logger(cfg: Any, run_dir: Path) -> RunLogger:
@@ -274,15 +297,8 @@ class Trainer:
                     s.eval_next = True
                 if done:
                     if s.eval_next:
-                        summary, values = evaluate(self.agent, env, cfg.eval_episodes, self.agent.discount)
-                        common = self._common()
-                        self.logger.log("eval", {**common, **summary, "seed": cfg.seed})
-                        for row in values:
-                            self.logger.log("value_error", {"step": s.step, **row})
+                        evaluate_and_log(self, bar)
                         s.eval_next = False
-                        bar.write(
-                            f"eval  step {s.step:>8d}  return {summary['episode_reward']:9.2f}  |V - V-hat| {summary['value_abs_error']:8.2f}"
-                        )
                     if s.step > 0:
                         if s.last_info.get("terminated", 0.0) and not self.agent.episodic:
                             raise ValueError(

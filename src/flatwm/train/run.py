@@ -13,6 +13,7 @@ from flatwm.train import checkpoint
 from flatwm.train.allocator import keep_freed_memory
 from flatwm.train.loop import write_run_files
 from flatwm.train.seeding import set_seed
+from flatwm.train.video import check_can_record
 
 
 def resolve_device(name: str) -> torch.device:
@@ -35,7 +36,7 @@ def setup(cfg: Any) -> tuple[Any, Any, torch.device]:
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     set_seed(cfg.seed)
-    env = make(cfg.task, cfg.seed)
+    env = make(cfg.task, cfg.seed, cfg.env_import)
     return env, agent_module(cfg.agent).make_agent(cfg, env, device), device
 
 
@@ -58,13 +59,15 @@ def train(cfg: Any) -> Path:
     if cfg.resume and not (run_dir / checkpoint.CHECKPOINT).exists():
         raise FileNotFoundError(f"resume=true but {run_dir / checkpoint.CHECKPOINT} does not exist")
     env, agent, device = setup(cfg)
-    module = agent_module(cfg.agent)
-    if not cfg.resume:
-        write_run_files(run_dir, cfg, device, {"description": module.describe(cfg, env, agent)})
-    trainer = module.make_trainer(cfg, env, agent, run_dir, device)
-    if cfg.resume:
-        trainer.restore()
     try:
+        if cfg.save_video:
+            check_can_record(env)  # before anything is written
+        module = agent_module(cfg.agent)
+        if not cfg.resume:
+            write_run_files(run_dir, cfg, device, {"description": module.describe(cfg, env, agent)})
+        trainer = module.make_trainer(cfg, env, agent, run_dir, device)
+        if cfg.resume:
+            trainer.restore()
         trainer.train()
     finally:
         env.close()

@@ -23,7 +23,7 @@ from torch import Tensor
 
 from flatwm.buffers import StreamBuffer
 from flatwm.train import checkpoint
-from flatwm.train.loop import evaluate, open_logger, restore_loop, save_loop
+from flatwm.train.loop import evaluate_and_log, open_logger, restore_loop, save_loop
 
 
 @dataclass
@@ -76,15 +76,6 @@ class StreamTrainer:
             "steps_per_second": s.step / max(elapsed, 1e-9),
         }
 
-    def _evaluate(self, bar: Any) -> None:
-        summary, values = evaluate(self.agent, self.env, self.cfg.eval_episodes, self.agent.discount)
-        self.logger.log("eval", {**self._common(), **summary, "seed": self.cfg.seed})
-        for row in values:
-            self.logger.log("value_error", {"step": self.state.step, **row})
-        bar.write(
-            f"eval  step {self.state.step:>8d}  return {summary['episode_reward']:9.2f}  |V - V-hat| {summary['value_abs_error']:8.2f}"
-        )
-
     def train(self) -> StreamState:
         cfg, s, env = self.cfg, self.state, self.env
         if s.complete:
@@ -101,7 +92,7 @@ class StreamTrainer:
                     self.save()
                 if s.done:
                     if s.eval_next or s.step >= cfg.steps:
-                        self._evaluate(bar)
+                        evaluate_and_log(self, bar)
                         s.eval_next = False
                     if s.episode_length > 0:
                         self.logger.log(

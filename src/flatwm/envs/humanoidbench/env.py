@@ -95,7 +95,9 @@ class HumanoidBenchEnv:
         info = {**terms, "terminated": float(terminated), "success": float(self._return >= self.task.success_bar)}
         return self._obs(), reward, terminated or self._t >= self.max_episode_steps, info
 
-    def render(self, width: int = 640, height: int = 480) -> np.ndarray:
+    render_fps = 1.0 / (FRAME_SKIP * TIMESTEP)
+
+    def render(self, width: int = 320, height: int = 240) -> np.ndarray:
         """An RGB frame (height, width, 3) from a camera that follows the pelvis (MUJOCO_GL=egl
         renders without a display, in software where there is no GPU)."""
         if self._renderer is None or self._renderer.width != width or self._renderer.height != height:

@@ -21,8 +21,8 @@ qpos here against 61 and 76 there.
 
 from __future__ import annotations
 
+import importlib.util
 import os
-from importlib import resources
 from pathlib import Path
 
 import mujoco
@@ -39,10 +39,14 @@ SERVOS = {
     "shoulder_yaw": (100.0, 2.0, 18.0),
     "elbow": (100.0, 2.0, 18.0),
 }
-# HumanoidBench mounts each hand here on the elbow link; the rotation points the hand's +z
-# (fingers) along the forearm's +x
-HAND_MOUNT = (0.169, 0.0, -0.02912)
-HAND_QUAT = (np.sqrt(0.5), 0.0, np.sqrt(0.5), 0.0)
+# HumanoidBench mounts each hand's frame at (0.169, 0, -0.02912) on the elbow link, rotated by
+# the quaternion (0, 1, 0, 1) / sqrt(2), and its wrist 0.15301 along that frame's z and 0.01 along
+# its x, turned a further 90 degrees about z. Composed, the wrist sits 0.322 m down the forearm (at
+# the end of the elbow link's mesh, clear of it) with the fingers (hand +z) along the forearm's +x
+# and the thumb (hand +x) pointing outwards (-y on the right arm). The mirrored left hand takes the
+# sagittal mirror of that rotation (so its thumb points to +y).
+WRIST_POS = (0.169 + 0.15301, 0.0, -0.02912 + 0.01)
+WRIST_QUAT = {"right": (-0.5, 0.5, -0.5, 0.5), "left": (0.5, 0.5, 0.5, 0.5)}
 
 
 def h1_path() -> Path:
@@ -52,7 +56,13 @@ def h1_path() -> Path:
 
 
 def hand_path() -> Path:
-    return Path(str(resources.files("gymnasium_robotics"))) / "envs/assets/hand/reach.xml"
+    # found, not imported: importing gymnasium_robotics registers (and announces) all its environments
+    spec = importlib.util.find_spec("gymnasium_robotics")
+    if spec is None or not spec.submodule_search_locations:
+        raise ImportError(
+            "the humanoidbench suite needs gymnasium-robotics' hand assets: pip install 'flatwm[humanoid]'"
+        )
+    return Path(list(spec.submodule_search_locations)[0]) / "envs/assets/hand/reach.xml"
 
 
 def _servo_class(joint: str) -> str:
@@ -104,9 +114,14 @@ def _attach_hand(h1: mujoco.MjSpec, side: str) -> None:
     hand = mujoco.MjSpec.from_file(str(hand_path()))  # a fresh spec per hand
     if side == "left":
         _mirror(hand)
+    # the hand file's own solver and size settings would conflict with H1's at attach time (MuJoCo
+    # logs a warning to MUJOCO_LOG.TXT in the working directory, then keeps H1's): take H1's here
+    hand.option.iterations = h1.option.iterations
+    for size in ("njmax", "nconmax", "nuser_jnt", "nuser_site", "nuser_tendon", "nuser_actuator", "nuser_sensor"):
+        setattr(hand, size, getattr(h1, size))
     wrist = hand.body("robot0:wrist")
-    wrist.pos, wrist.quat = [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]  # the mount gives the offset
-    frame = h1.body(f"{side}_elbow_link").add_frame(pos=list(HAND_MOUNT), quat=list(HAND_QUAT))
+    wrist.pos, wrist.quat = [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]  # the frame gives the offset
+    frame = h1.body(f"{side}_elbow_link").add_frame(pos=list(WRIST_POS), quat=list(WRIST_QUAT[side]))
     frame.attach_body(wrist, f"{side[0]}h_", "")
 
 
