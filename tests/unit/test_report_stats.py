@@ -53,6 +53,19 @@ def test_gains_reproduce_the_papers_dmc_headline() -> None:
     assert round(100 * g["aggregated_return_gain"], 1) == 12.5  # and +12.5% on aggregated returns
 
 
+def test_gains_on_the_papers_humanoidbench_table() -> None:
+    """The same definitions on Table 9 give +101.0% and +40.8%; the paper's text says +89.1%,
+    which no definition reproduces from the table (README, Reports), so the report prints these."""
+    from flatwm.report.tables import paper_returns
+
+    paper = paper_returns()
+    tasks = ["balance_hard", "balance_simple", "stair", "walk", "run", "stand", "sit_simple", "sit_hard"]
+    tasks += ["crawl", "pole", "hurdle"]
+    g = relative_gains({t: paper[(t, "tdmpc2_sam")][0] for t in tasks}, {t: paper[(t, "tdmpc2")][0] for t in tasks})
+    assert round(100 * g["average_per_task_gain"], 1) == 101.0
+    assert round(100 * g["aggregated_return_gain"], 1) == 40.8
+
+
 def test_atari_aggregates_on_tiny_arrays() -> None:
     assert human_normalised(7128.0, 228.0, 7128.0) == 1.0 and human_normalised(228.0, 228.0, 7128.0) == 0.0
     assert iqm(np.array([0.0, 1, 2, 3, 4, 5, 6, 100])) == pytest.approx(3.5)  # middle four of eight
