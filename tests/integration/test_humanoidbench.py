@@ -126,6 +126,24 @@ def test_hands_are_mounted_where_humanoidbench_mounts_them() -> None:
         assert outwards * (thumb[1] - palm[1]) > 0.01
 
 
+def test_success_is_the_return_so_far_reaching_the_bar() -> None:
+    """HumanoidBench's criterion: an episode succeeds once its return passes the task's bar. The
+    bar is lowered here so that a standing start reaches it within the test."""
+    import dataclasses
+
+    env = make("humanoidbench/h1-crawl", 0)  # crawl never terminates
+    env.task = dataclasses.replace(env.task, success_bar=3.0)
+    for _ in range(2):  # and a reset starts the count again
+        env.reset()
+        total, flags = 0.0, []
+        for _ in range(40):
+            _, reward, _, info = env.step(torch.zeros(env.action_dim))
+            total += reward
+            flags.append((info["success"], float(total >= 3.0)))
+        assert all(f == expected for f, expected in flags)
+        assert flags[0][0] == 0.0 and flags[-1][0] == 1.0
+
+
 def test_seeded_resets_and_steps_repeat() -> None:
     def play(seed: int) -> list[torch.Tensor]:
         env = make("humanoidbench/h1hand-run", seed)
