@@ -33,9 +33,13 @@ def load(path: Path, mmap: bool = False) -> dict[str, Any]:
 FREE_KEYS = ("resume", "progress", "device", "threads", "enable_wandb", "save_video")
 
 
-def refuse_changed_config(saved: dict[str, Any], given: dict[str, Any]) -> None:
-    """Refuse to resume a checkpoint with a config that differs from the one it was written with."""
-    # a key the checkpoint lacks came into flatwm after it was written, so the run had its default
-    changed = {k: (saved[k], v) for k, v in given.items() if k not in FREE_KEYS and k in saved and saved[k] != v}
+def refuse_changed_config(saved: dict[str, Any], given: dict[str, Any], defaults: dict[str, Any]) -> None:
+    """Refuse to resume a checkpoint with a config that differs from the one it was written with.
+    A key the checkpoint lacks came into flatwm after it was written: the run had its default."""
+    changed = {
+        k: (saved.get(k, defaults.get(k)), v)
+        for k, v in given.items()
+        if k not in FREE_KEYS and saved.get(k, defaults.get(k)) != v
+    }
     if changed:
         raise ValueError(f"resume=true with a config that differs from the checkpoint's: {changed} (saved, given)")
