@@ -241,9 +241,14 @@ def cmd_report(args: argparse.Namespace) -> int:
     comp = comparisons(cells, treated, control)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    text = f"# flatwm report\n\n{len(records)} runs from {', '.join(args.runs)}.\n\n" + markdown(
-        cells, comp, treated, control
-    )
+    unfinished = [r for r in records if not r.finished]
+    text = f"# flatwm report\n\n{len(records)} runs from {', '.join(args.runs)}."
+    if unfinished:
+        text += (
+            f" {len(unfinished)} of them have not reached their budget (still running, or stopped): "
+            "tables compare at the last step every run of a task reached."
+        )
+    text += "\n\n" + markdown(cells, comp, treated, control)
     text += "\n" + atari_section(cells, treated, control)
     for section in (
         radius_section(records, out),

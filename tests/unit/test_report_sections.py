@@ -21,11 +21,19 @@ from flatwm.report.stats import sem
 
 
 def run(
-    root: Path, task: str, seed: int, rho: float, target: str, ret: float, sps: float = 10.0, lam: float | None = None
+    root: Path,
+    task: str,
+    seed: int,
+    rho: float,
+    target: str,
+    ret: float,
+    sps: float = 10.0,
+    lam: float | None = None,
+    steps: int = 1000,
 ) -> Path:
-    d = root / f"{task.replace('/', '-')}-{target}-{rho}-{seed}"
+    d = root / f"{task.replace('/', '-')}-{target}-{rho}-{seed}-{steps}"
     d.mkdir(parents=True)
-    cfg = {"agent": "tdmpc2", "task": task, "seed": seed, "sam": {"rho": rho, "target": target}}
+    cfg = {"agent": "tdmpc2", "task": task, "seed": seed, "steps": steps, "sam": {"rho": rho, "target": target}}
     (d / "config.json").write_text(json.dumps(cfg))
     (d / "eval.csv").write_text(f"step,episode_reward,seed\n0,1.0,{seed}\n1000,{ret},{seed}\n")
     (d / "value_error.csv").write_text(
@@ -77,6 +85,11 @@ def test_hessian_value_error_and_overhead(runs: Path, tmp_path: Path) -> None:
     assert (tmp_path / "value_error.png").stat().st_size > 0
     text = overhead_section(records, "tdmpc2_sam", "tdmpc2")
     assert "| dmc/humanoid-run | 0.1000 | 0.1250 | 1.25x |" in text
+    # a run that stopped short of its budget has not paid its share of updates: it is left out
+    run(runs, "dmc/humanoid-run", 3, 1e-3, "dynamics", 80.0, sps=1000.0, steps=5000)
+    records = load_runs([runs])
+    assert [r.finished for r in records].count(False) == 1
+    assert "| dmc/humanoid-run | 0.1000 | 0.1250 | 1.25x |" in overhead_section(records, "tdmpc2_sam", "tdmpc2")
 
 
 def test_sections_say_what_is_missing_and_stay_silent_without_data(tmp_path: Path) -> None:

@@ -21,6 +21,13 @@ class RunRecord:
     sam: dict[str, Any]
     evals: dict[int, float]  # step -> mean evaluation return
     value_errors: list[dict[str, float]] = field(default_factory=list)
+    steps: int = 0  # the budget
+    last_step: int = 0  # the last step train.csv logged
+    steps_per_second: float | None = None  # at that step, over the whole run so far
+
+    @property
+    def finished(self) -> bool:
+        return self.last_step >= self.steps > 0
 
     @property
     def method(self) -> str:
@@ -58,7 +65,20 @@ def load_runs(paths: list[Path]) -> list[RunRecord]:
         cfg = json.loads((run_dir / "config.json").read_text())
         evals = {int(r["step"]): float(r["episode_reward"]) for r in _rows(run_dir / "eval.csv")}
         values = [{k: float(v) for k, v in r.items()} for r in _rows(run_dir / "value_error.csv")]
+        train = _rows(run_dir / "train.csv")
+        last = train[-1] if train else {}
         records.append(
-            RunRecord(run_dir, cfg["agent"], cfg["task"], int(cfg["seed"]), dict(cfg.get("sam", {})), evals, values)
+            RunRecord(
+                run_dir,
+                cfg["agent"],
+                cfg["task"],
+                int(cfg["seed"]),
+                dict(cfg.get("sam", {})),
+                evals,
+                values,
+                steps=int(cfg.get("steps", 0)),
+                last_step=int(last.get("step") or 0),
+                steps_per_second=float(last["steps_per_second"]) if last.get("steps_per_second") else None,
+            )
         )
     return records

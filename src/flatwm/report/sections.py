@@ -209,29 +209,19 @@ def value_error_section(records: list[RunRecord], out: Path | None) -> str:
 # ---- compute overhead -------------------------------------------------------------------------
 
 
-def _throughput(run_dir: Path) -> float | None:
-    path = run_dir / "train.csv"
-    if not path.exists():
-        return None
-    with path.open(newline="") as f:
-        rows = list(csv.DictReader(f))
-    return float(rows[-1]["steps_per_second"]) if rows and rows[-1].get("steps_per_second") else None
-
-
 def overhead_section(records: list[RunRecord], treated: str, control: str) -> str:
     """Wall time per environment step (updates included), ``treated`` over ``control``, per task."""
     speed: dict[tuple[str, str], list[float]] = defaultdict(list)
     for r in records:
-        sps = _throughput(r.run_dir)
-        if sps:
-            speed[(r.task, r.method)].append(sps)
+        if r.finished and r.steps_per_second:  # a run still going has not paid its share of updates
+            speed[(r.task, r.method)].append(r.steps_per_second)
     tasks = sorted({t for t, m in speed if (t, treated) in speed and (t, control) in speed})
     if not tasks:
         return ""
     lines = [
         "## Compute overhead",
         "",
-        "Wall-clock seconds per environment step over whole runs (acting, updates, evaluation), from `train.csv`; runs on shared machines are noisy, `make bench` times updates side by side.",
+        "Wall-clock seconds per environment step over whole finished runs (acting, updates, evaluation), from `train.csv`; runs on shared machines are noisy, `make bench` times updates side by side.",
         "",
         f"| task | {control} s/step | {treated} s/step | ratio |",
         "|---|---|---|---|",

@@ -72,7 +72,7 @@ def fisher_combined(p_values: Sequence[float]) -> tuple[float, float]:
     p = np.asarray(p_values, dtype=float)
     if len(p) == 0 or np.any((p <= 0) | (p > 1)):
         raise ValueError(f"p-values must lie in (0, 1], got {p.tolist()}")
-    x = float(-2 * np.log(p).sum())
+    x = float(-2 * np.log(p).sum()) + 0.0  # + 0.0: -0.0 when every p is 1
     k = len(p)
     # the chi^2 survival function with even degrees of freedom 2k has a closed form
     half = x / 2

@@ -117,7 +117,8 @@ def markdown(cells: list[Cell], comparison: dict[str, Any] | None, treated: str,
             "|---|---|---|---|",
         ]
         for task, v in comparison["tests"].items():
-            lines.append(f"| {task} | {v['t']:.2f} | {v['p']:.3f} | {v['seeds']} |")
+            t = "undefined (every seed tied)" if math.isnan(v["t"]) else f"{v['t']:.2f}"
+            lines.append(f"| {task} | {t} | {v['p']:.3f} | {v['seeds']} |")
         if comparison["fisher"]:
             x, p = comparison["fisher"]
             lines.append(f"\nFisher's combined p over {len(comparison['tests'])} task(s): {p:.4f} (X² = {x:.2f}).")
