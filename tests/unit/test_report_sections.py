@@ -81,7 +81,7 @@ def test_hessian_value_error_and_overhead(runs: Path, tmp_path: Path) -> None:
     assert "2 run(s) have no diagnostics.json" in text  # the policy-target runs
     text = value_error_section(records, tmp_path)
     # per run at step 1000: mean(seed, 3 seed) = 2 seed -> runs 2 and 4
-    assert f"| dmc/humanoid-run | tdmpc2 | 1000 | 2 | 3.0 ± {sem([2.0, 4.0]):.1f} |" in text
+    assert f"| dmc/humanoid-run | tdmpc2 | 1000 | 2 | 3.000 ± {sem([2.0, 4.0]):.3f} |" in text
     assert (tmp_path / "value_error.png").stat().st_size > 0
     text = overhead_section(records, "tdmpc2_sam", "tdmpc2")
     assert "| dmc/humanoid-run | 0.1000 | 0.1250 | 1.25x |" in text

@@ -53,6 +53,14 @@ def test_gains_reproduce_the_papers_dmc_headline() -> None:
     assert round(100 * g["aggregated_return_gain"], 1) == 12.5  # and +12.5% on aggregated returns
 
 
+def test_a_gain_over_a_zero_baseline_is_undefined_and_left_out() -> None:
+    g = relative_gains({"a": 0.0, "b": 150.0}, {"a": 0.0, "b": 100.0})
+    assert math.isnan(g["gain/a"]) and g["average_per_task_gain"] == pytest.approx(0.5)
+    assert g["aggregated_return_gain"] == pytest.approx(0.5)
+    g = relative_gains({"a": 3.0}, {"a": 0.0})
+    assert math.isnan(g["average_per_task_gain"]) and math.isnan(g["aggregated_return_gain"])
+
+
 def test_gains_on_the_papers_humanoidbench_table() -> None:
     """The same definitions on Table 9 give +101.0% and +40.8%; the paper's text says +89.1%,
     which no definition reproduces from the table (README, Reports), so the report prints these."""

@@ -47,7 +47,7 @@ def test_tables_aggregate_seeds_at_the_last_common_step(tmp_path: Path) -> None:
     assert (
         "| dmc/dog-run | tdmpc2 | 1000 | 3 |" in text and "428 ± 39" in text and "552 ± 17" in text
     )  # the paper's Table 10
-    assert "Fisher's combined p over 1 task(s)" in text
+    assert "Fisher's combined p over the 1 task(s) with a defined test" in text
     with pytest.raises(ValueError, match="not an evaluation step of every run"):
         returns_table(records, step=2000)
 

@@ -35,8 +35,11 @@ def _last_common(runs: list[RunRecord]) -> int | None:
 
 
 def _spread(values: list[float]) -> str:
-    s = sem(values)
-    return f"{np.mean(values):.1f} ± {s:.1f}" if math.isfinite(s) else f"{np.mean(values):.1f} (one seed)"
+    """Mean ± SEM: one decimal for returns and large eigenvalues, three below 10 (a small model's
+    eigenvalues, value errors) so that differences stay visible."""
+    m, s = float(np.mean(values)), sem(values)
+    d = 1 if abs(m) >= 10 else 3
+    return f"{m:.{d}f} ± {s:.{d}f}" if math.isfinite(s) else f"{m:.{d}f} (one seed)"
 
 
 def _figure(alt: str, draw: Callable[[], Path]) -> str:

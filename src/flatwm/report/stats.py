@@ -80,15 +80,18 @@ def fisher_combined(p_values: Sequence[float]) -> tuple[float, float]:
 
 
 def relative_gains(treated: Mapping[str, float], control: Mapping[str, float]) -> dict[str, float]:
-    """Per-task mean gain, average of per-task relative gains, and aggregated-return gain."""
+    """Per-task mean gain, average of per-task relative gains, and aggregated-return gain. A
+    relative gain over a baseline of 0 is undefined (NaN) and left out of the average; both
+    averages are NaN where nothing is left to average."""
     tasks = sorted(set(treated) & set(control))
     if not tasks:
         raise ValueError("no task in common between the two methods")
-    per_task = {t: (treated[t] - control[t]) / abs(control[t]) for t in tasks}
+    per_task = {t: (treated[t] - control[t]) / abs(control[t]) if control[t] else math.nan for t in tasks}
+    defined = [g for g in per_task.values() if not math.isnan(g)]
     total_t, total_c = sum(treated[t] for t in tasks), sum(control[t] for t in tasks)
     return {
-        "average_per_task_gain": float(np.mean(list(per_task.values()))),
-        "aggregated_return_gain": (total_t - total_c) / abs(total_c),
+        "average_per_task_gain": float(np.mean(defined)) if defined else math.nan,
+        "aggregated_return_gain": (total_t - total_c) / abs(total_c) if total_c else math.nan,
         **{f"gain/{t}": g for t, g in per_task.items()},
     }
 

@@ -85,13 +85,18 @@ def comparisons(cells: list[Cell], treated: str, control: str) -> dict[str, Any]
             xb = [b.returns[b.seeds.index(s)] for s in seeds]
             t, p = paired_t_test(xa, xb)
             tests[task] = {"t": t, "p": p, "seeds": len(seeds)}
-    ps = [v["p"] for v in tests.values() if 0 < v["p"] <= 1]
+    # a test with every seed tied has no t statistic: it says nothing, so Fisher leaves it out
+    ps = [v["p"] for v in tests.values() if 0 < v["p"] <= 1 and not math.isnan(v["t"])]
     gains = (
         relative_gains({t: by[(t, treated)].mean for t in tasks}, {t: by[(t, control)].mean for t in tasks})
         if tasks
         else {}
     )
     return {"tasks": tasks, "tests": tests, "fisher": fisher_combined(ps) if ps else None, "gains": gains}
+
+
+def _percent(x: float) -> str:
+    return "undefined" if math.isnan(x) else f"{100 * x:+.1f}%"
 
 
 def markdown(cells: list[Cell], comparison: dict[str, Any] | None, treated: str, control: str) -> str:
@@ -108,10 +113,16 @@ def markdown(cells: list[Cell], comparison: dict[str, Any] | None, treated: str,
         )
     if comparison and comparison["tasks"]:
         g = comparison["gains"]
+        undefined = [t for t in comparison["tasks"] if math.isnan(g[f"gain/{t}"])]
+        note = (
+            f" The relative gain is undefined on {', '.join(undefined)} ({control}'s mean return is 0) and left out of the average."
+            if undefined
+            else ""
+        )
         lines += [
             "",
             f"{treated} against {control} over {len(comparison['tasks'])} task(s): average per-task gain "
-            f"{100 * g['average_per_task_gain']:+.1f}%, aggregated-return gain {100 * g['aggregated_return_gain']:+.1f}%.",
+            f"{_percent(g['average_per_task_gain'])}, aggregated-return gain {_percent(g['aggregated_return_gain'])}.{note}",
             "",
             "| task | t (paired, one-tailed) | p | seeds |",
             "|---|---|---|---|",
@@ -121,7 +132,8 @@ def markdown(cells: list[Cell], comparison: dict[str, Any] | None, treated: str,
             lines.append(f"| {task} | {t} | {v['p']:.3f} | {v['seeds']} |")
         if comparison["fisher"]:
             x, p = comparison["fisher"]
-            lines.append(f"\nFisher's combined p over {len(comparison['tests'])} task(s): {p:.4f} (X² = {x:.2f}).")
+            n = sum(not math.isnan(v["t"]) for v in comparison["tests"].values())
+            lines.append(f"\nFisher's combined p over the {n} task(s) with a defined test: {p:.4f} (X² = {x:.2f}).")
         if not comparison["tests"]:
             lines.append("\nNo task has two or more seeds of both methods: no t-test.")
     return "\n".join(lines) + "\n"
