@@ -88,13 +88,38 @@ def test_local_sweep_isolates_failures_skips_and_resumes(tmp_path: Path, monkeyp
     assert checkpoint.load(interrupted.run_dir / checkpoint.CHECKPOINT)["loop"]["complete"]
 
 
-def test_ray_sweep_runs_each_run_as_a_task(tmp_path: Path) -> None:
+def test_ray_sweep_isolates_failures_skips_and_resumes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     pytest.importorskip("ray")
     from flatwm.experiments.ray import run_ray
 
-    spec = {**SPEC, "tasks": ["dmc/cartpole-swingup"], "overrides": {**TINY, "steps": 600, "eval_freq": 500}}
+    spec = {**SPEC, "overrides": {**TINY, "steps": 600, "eval_freq": 500}}
     runs = expand(spec, tmp_path)
     outcomes = run_ray(runs, threads_per_run=1, retries=0)
-    assert sorted(o.status for o in outcomes) == ["complete", "complete"]
-    assert all(run_state(r.run_dir) == "complete" for r in runs)
-    assert sorted(o.status for o in run_ray(runs, threads_per_run=1)) == ["skipped", "skipped"]
+    status = {o.run.id: o.status for o in outcomes}
+    good = [r for r in runs if r.task == "dmc/cartpole-swingup"]
+    assert [status[r.id] for r in good] == ["complete", "complete"]  # the failing runs stopped nothing
+    for r in runs:
+        if r.task == "dmc/no-such-task":
+            assert status[r.id] == "failed" and "unknown task" in (r.run_dir / "failure.txt").read_text()
+
+    # a run killed after its step-500 checkpoint; the second invocation resumes it, skips the other
+    interrupted = good[0]
+    for name in list(interrupted.run_dir.iterdir()):
+        name.unlink()
+    calls = {"n": 0}
+    original = TDMPC2Agent.update
+
+    def dies(self: TDMPC2Agent, batch: dict) -> dict:
+        calls["n"] += 1
+        if calls["n"] == 550:
+            raise KeyboardInterrupt("killed")
+        return original(self, batch)
+
+    monkeypatch.setattr(TDMPC2Agent, "update", dies)
+    with pytest.raises(KeyboardInterrupt):
+        execute(dataclasses.replace(interrupted, overrides={**interrupted.overrides, "threads": 1}), 0)
+    monkeypatch.setattr(TDMPC2Agent, "update", original)
+    assert run_state(interrupted.run_dir) == "resumable"
+    again = {o.run.id: o.status for o in run_ray(good, threads_per_run=1)}
+    assert again == {good[0].id: "complete", good[1].id: "skipped"}
+    assert checkpoint.load(interrupted.run_dir / checkpoint.CHECKPOINT)["loop"]["complete"]
