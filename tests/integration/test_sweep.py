@@ -15,6 +15,7 @@ from conftest import TINY_TDMPC2  # noqa: E402
 from flatwm.agents.tdmpc2 import TDMPC2Agent  # noqa: E402
 from flatwm.experiments import expand  # noqa: E402
 from flatwm.experiments.local import execute, progress_table, run_local, run_state  # noqa: E402
+from flatwm.experiments.spec import Run  # noqa: E402
 from flatwm.train import checkpoint  # noqa: E402
 
 TINY = {**TINY_TDMPC2, "eval_freq": 1000, "eval_episodes": 1, "checkpoint_freq": 500}
@@ -27,6 +28,27 @@ SPEC = {
     "variants": [{"name": "base", "overrides": {"sam.rho": 0.0}}, {"name": "sam", "overrides": {"sam.rho": 1e-3}}],
     "overrides": TINY,
 }
+
+
+def interrupt_after_checkpoint(run: Run, monkeypatch: pytest.MonkeyPatch, at_update: int) -> None:
+    """Run ``run`` afresh in this process and kill it at its ``at_update``-th update, after its
+    step-500 checkpoint: it is left resumable."""
+    for name in list(run.run_dir.iterdir()):
+        name.unlink()
+    calls = {"n": 0}
+    original = TDMPC2Agent.update
+
+    def dies(self: TDMPC2Agent, batch: dict) -> dict:
+        calls["n"] += 1
+        if calls["n"] == at_update:
+            raise KeyboardInterrupt("killed")
+        return original(self, batch)
+
+    monkeypatch.setattr(TDMPC2Agent, "update", dies)
+    with pytest.raises(KeyboardInterrupt):
+        execute(dataclasses.replace(run, overrides={**run.overrides, "threads": 1}), 0)
+    monkeypatch.setattr(TDMPC2Agent, "update", original)
+    assert run_state(run.run_dir) == "resumable"
 
 
 def test_local_sweep_isolates_failures_skips_and_resumes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -66,22 +88,7 @@ def test_local_sweep_isolates_failures_skips_and_resumes(tmp_path: Path, monkeyp
     good = [r for r in runs if r.task == "dmc/cartpole-swingup"]
     interrupted = good[0]
     stamp = (interrupted.run_dir / "eval.csv").read_text()
-    for name in list(interrupted.run_dir.iterdir()):
-        name.unlink()
-    calls = {"n": 0}
-    original = TDMPC2Agent.update
-
-    def dies(self: TDMPC2Agent, batch: dict) -> dict:
-        calls["n"] += 1
-        if calls["n"] == 600:
-            raise KeyboardInterrupt("killed")
-        return original(self, batch)
-
-    monkeypatch.setattr(TDMPC2Agent, "update", dies)
-    with pytest.raises(KeyboardInterrupt):
-        execute(dataclasses.replace(interrupted, overrides={**interrupted.overrides, "threads": 1}), 0)
-    monkeypatch.setattr(TDMPC2Agent, "update", original)
-    assert run_state(interrupted.run_dir) == "resumable"
+    interrupt_after_checkpoint(interrupted, monkeypatch, at_update=600)
     again = run_local(good, workers=1, threads_per_run=1)
     assert sorted(o.status for o in again) == ["complete", "skipped"]
     assert (interrupted.run_dir / "eval.csv").read_text().split("\n")[0] == stamp.split("\n")[0]
@@ -104,22 +111,7 @@ def test_ray_sweep_isolates_failures_skips_and_resumes(tmp_path: Path, monkeypat
 
     # a run killed after its step-500 checkpoint; the second invocation resumes it, skips the other
     interrupted = good[0]
-    for name in list(interrupted.run_dir.iterdir()):
-        name.unlink()
-    calls = {"n": 0}
-    original = TDMPC2Agent.update
-
-    def dies(self: TDMPC2Agent, batch: dict) -> dict:
-        calls["n"] += 1
-        if calls["n"] == 550:
-            raise KeyboardInterrupt("killed")
-        return original(self, batch)
-
-    monkeypatch.setattr(TDMPC2Agent, "update", dies)
-    with pytest.raises(KeyboardInterrupt):
-        execute(dataclasses.replace(interrupted, overrides={**interrupted.overrides, "threads": 1}), 0)
-    monkeypatch.setattr(TDMPC2Agent, "update", original)
-    assert run_state(interrupted.run_dir) == "resumable"
+    interrupt_after_checkpoint(interrupted, monkeypatch, at_update=550)
     again = {o.run.id: o.status for o in run_ray(good, threads_per_run=1)}
     assert again == {good[0].id: "complete", good[1].id: "skipped"}
     assert checkpoint.load(interrupted.run_dir / checkpoint.CHECKPOINT)["loop"]["complete"]
