@@ -86,13 +86,20 @@ def comparisons(cells: list[Cell], treated: str, control: str) -> dict[str, Any]
             t, p = paired_t_test(xa, xb)
             tests[task] = {"t": t, "p": p, "seeds": len(seeds)}
     # a test with every seed tied has no t statistic: it says nothing, so Fisher leaves it out
-    ps = [v["p"] for v in tests.values() if 0 < v["p"] <= 1 and not math.isnan(v["t"])]
+    combined = [t for t, v in tests.items() if 0 < v["p"] <= 1 and not math.isnan(v["t"])]
+    ps = [tests[t]["p"] for t in combined]
     gains = (
         relative_gains({t: by[(t, treated)].mean for t in tasks}, {t: by[(t, control)].mean for t in tasks})
         if tasks
         else {}
     )
-    return {"tasks": tasks, "tests": tests, "fisher": fisher_combined(ps) if ps else None, "gains": gains}
+    return {
+        "tasks": tasks,
+        "tests": tests,
+        "fisher": fisher_combined(ps) if ps else None,
+        "fisher_tasks": combined,
+        "gains": gains,
+    }
 
 
 def _percent(x: float) -> str:
@@ -132,8 +139,10 @@ def markdown(cells: list[Cell], comparison: dict[str, Any] | None, treated: str,
             lines.append(f"| {task} | {t} | {v['p']:.3f} | {v['seeds']} |")
         if comparison["fisher"]:
             x, p = comparison["fisher"]
-            n = sum(not math.isnan(v["t"]) for v in comparison["tests"].values())
-            lines.append(f"\nFisher's combined p over the {n} task(s) with a defined test: {p:.4f} (X² = {x:.2f}).")
+            lines.append(
+                f"\nFisher's combined p over the {len(comparison['fisher_tasks'])} task(s) with a defined test: "
+                f"{p:.4f} (X² = {x:.2f})."
+            )
         if not comparison["tests"]:
             lines.append("\nNo task has two or more seeds of both methods: no t-test.")
     return "\n".join(lines) + "\n"

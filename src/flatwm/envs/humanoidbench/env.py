@@ -41,6 +41,7 @@ def compile_model(robot_name: str, task: str) -> mujoco.MjModel:
 
 class HumanoidBenchEnv:
     episodic = True
+    render_fps = 1.0 / (FRAME_SKIP * TIMESTEP)  # one frame per control step
 
     def __init__(self, robot_name: str, task: str, seed: int) -> None:
         if robot_name not in ROBOTS:
@@ -94,8 +95,6 @@ class HumanoidBenchEnv:
         self._return += reward
         info = {**terms, "terminated": float(terminated), "success": float(self._return >= self.task.success_bar)}
         return self._obs(), reward, terminated or self._t >= self.max_episode_steps, info
-
-    render_fps = 1.0 / (FRAME_SKIP * TIMESTEP)
 
     def render(self, width: int = 320, height: int = 240) -> np.ndarray:
         """An RGB frame (height, width, 3) from a camera that follows the pelvis (MUJOCO_GL=egl
