@@ -1,6 +1,17 @@
 """Building blocks shared by the world models: normalised MLPs, SimNorm, two-hot regression."""
 
-from flatwm.nn.layers import NormedLinear, SimNorm, mlp, trunc_normal_init
+from flatwm.nn.layers import Mish, NormedLinear, SimNorm, mish, mlp, simnorm, trunc_normal_init
 from flatwm.nn.twohot import TwoHot, symexp, symlog
 
-__all__ = ["NormedLinear", "SimNorm", "TwoHot", "mlp", "symexp", "symlog", "trunc_normal_init"]
+__all__ = [
+    "Mish",
+    "NormedLinear",
+    "SimNorm",
+    "TwoHot",
+    "mish",
+    "mlp",
+    "simnorm",
+    "symexp",
+    "symlog",
+    "trunc_normal_init",
+]

@@ -1,12 +1,85 @@
-"""TD-MPC2's layers: Linear -> (Dropout) -> LayerNorm -> activation blocks, and SimNorm."""
+"""TD-MPC2's layers: Linear -> (Dropout) -> LayerNorm -> activation blocks, and SimNorm.
+
+On the CPU, ATen's Mish and its backward evaluate tanh(softplus(x)) per element without
+vectorising, and a softmax over groups of 8 vectorises over the group (8 lanes, a reduction per
+group): at model size 1 the two took about half of planning and a third of an update, more than the
+matrix products. Both are computed here by exact formulations whose passes vectorise over the whole
+tensor; the values and gradients equal ``F.mish`` / ``F.softmax`` to fp32 rounding, and other
+devices keep the fused ATen kernels.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+
+def _mish_parts(x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Mish(x), e = exp(min(x, 20)) and n + 2 (see :class:`_Mish`)."""
+    e = x.clamp(max=20.0).exp_()
+    n = (e + 2).mul_(e)
+    den = n + 2
+    return n.mul_(x).div_(den), e, den
+
+
+class _Mish(torch.autograd.Function):
+    """Mish = x tanh(softplus(x)) = x n / (n + 2) with n = e (e + 2), e = exp(x): one exponential.
+
+    The ratio form keeps full relative precision for negative x, where x - 2x / (n + 2) would
+    cancel. e is computed from min(x, 20), beyond which n / (n + 2) is 1 in both precisions, so
+    nothing overflows. The derivative is n / (n + 2) + 4 x e (1 + e) / (n + 2)^2.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, x: Tensor) -> Tensor:
+        y, e, den = _mish_parts(x)
+        ctx.save_for_backward(x, e, den)
+        return y
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> Tensor:
+        x, e, den = ctx.saved_tensors
+        if torch.is_grad_enabled():  # double backward: the derivative as a differentiable function of x
+            e = x.clamp(max=20.0).exp()
+            den = (e + 2) * e + 2
+            r = 1 / den
+            return grad * ((den - 2) * r + 4 * x * e * (1 + e) * r * r)
+        r = den.reciprocal()
+        k = (e + 1).mul_(e).mul_(x).mul_(r).mul_(4)  # 4 x e (1 + e) / (n + 2)
+        return k.add_(den).sub_(2).mul_(r).mul_(grad)
+
+
+def mish(x: Tensor) -> Tensor:
+    """Mish, the TD-MPC2 activation, by the vectorised one-exponential form on the CPU."""
+    if x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64):
+        return F.mish(x)
+    if x.requires_grad and torch.is_grad_enabled():
+        return _Mish.apply(x)
+    return _mish_parts(x)[0]  # planning: no graph, nothing saved
+
+
+class Mish(nn.Module):
+    """``nn.Mish`` computed by :func:`mish` (no parameters: module trees and checkpoints are unchanged)."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        return mish(x)
+
+
+def simnorm(x: Tensor, dim: int) -> Tensor:
+    """A softmax over consecutive groups of ``dim`` features.
+
+    On the CPU the softmax runs over the strided group axis of the (..., dim, groups) view, so
+    that its passes vectorise across groups; it is the same softmax, with the same max shift.
+    """
+    shape = x.shape
+    if x.device.type != "cpu":
+        return F.softmax(x.view(*shape[:-1], -1, dim), dim=-1).view(shape)
+    groups = x.reshape(-1, shape[-1] // dim, dim).transpose(1, 2)
+    return F.softmax(groups, dim=1).transpose(1, 2).reshape(shape)
 
 
 class SimNorm(nn.Module):
@@ -19,8 +92,7 @@ class SimNorm(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         if x.shape[-1] % self.dim:
             raise ValueError(f"SimNorm groups of {self.dim} do not divide the feature size {x.shape[-1]}")
-        shape = x.shape
-        return F.softmax(x.view(*shape[:-1], -1, self.dim), dim=-1).view(shape)
+        return simnorm(x, self.dim)
 
     def extra_repr(self) -> str:
         return f"dim={self.dim}"
@@ -32,7 +104,7 @@ class NormedLinear(nn.Linear):
     def __init__(self, in_features: int, out_features: int, dropout: float = 0.0, act: nn.Module | None = None) -> None:
         super().__init__(in_features, out_features)
         self.ln = nn.LayerNorm(out_features)
-        self.act = act if act is not None else nn.Mish()
+        self.act = act if act is not None else Mish()
         self.dropout = nn.Dropout(dropout) if dropout else None
 
     def forward(self, x: Tensor) -> Tensor:
