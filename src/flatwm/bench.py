@@ -18,6 +18,7 @@ built-in table (dog-run: obs 223, action 38; cartpole-swingup: obs 5, action 1).
 from __future__ import annotations
 
 import copy
+import math
 import platform
 import statistics
 import time
@@ -103,6 +104,101 @@ def time_interleaved(cases: dict[str, Callable[[], Any]], repeats: int, warmup: 
     }
 
 
+# Where time goes, by the self time of the profiler's ops. Matrix products: what the FLOP floor
+# counts. Elementwise: pointwise arithmetic, activations, normalisations, softmaxes and their
+# backward passes, dropout masks. Everything else (copies, reductions, indexing, the optimizer's
+# foreach kernels) is "other ops"; wall time outside any op (Python, dispatch) is "outside ops".
+MATMUL_OPS = frozenset(
+    {"aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::addmv", "aten::mv", "aten::dot"}
+)
+ELEMENTWISE_OPS = frozenset(
+    "aten::" + name
+    for name in (
+        "mish mish_backward tanh tanh_backward sigmoid sigmoid_backward exp exp_ expm1 log log1p log_ sign abs "
+        "sqrt rsqrt reciprocal reciprocal_ neg pow square add add_ sub sub_ rsub mul mul_ div div_ addcmul "
+        "addcmul_ addcdiv addcdiv_ lerp lerp_ clamp clamp_ clamp_min clamp_max maximum minimum where "
+        "nan_to_num masked_fill masked_fill_ relu threshold_backward silu silu_backward gelu gelu_backward "
+        "native_layer_norm native_layer_norm_backward _softmax _softmax_backward_data _log_softmax "
+        "_log_softmax_backward_data bernoulli_ native_dropout native_dropout_backward fill_ zero_ "
+        "le gt lt ge eq ne logical_and floor frac mse_loss mse_loss_backward binary_cross_entropy_with_logits"
+    ).split()
+)
+
+
+def matmul_peak_gflops(device: torch.device, size: int = 1024, repeats: int = 5) -> float:
+    """This machine's dense float32 matrix-product rate at the current thread count (best of
+    ``repeats``): the rate the FLOP floor of a case is computed at."""
+    a = torch.randn(size, size, device=device)
+    b = torch.randn(size, size, device=device)
+    best = math.inf
+    for _ in range(repeats + 1):
+        _sync(device)
+        start = time.perf_counter()
+        a @ b
+        _sync(device)
+        best = min(best, time.perf_counter() - start)
+    return 2 * size**3 / best / 1e9
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def profile_case(fn: Callable[[], Any], device: torch.device, peak_gflops: float, calls: int = 3) -> dict[str, Any]:
+    """One case under the profiler: the shares of its wall time (matrix products, elementwise,
+    other ops, outside ops), its matrix-product GFLOP, the FLOP floor at ``peak_gflops``, the
+    heaviest ops, SAM's labelled parts, and the peak memory its tensors held above the start."""
+    from torch.profiler import ProfilerActivity, profile
+
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+        start_mem = torch.cuda.memory_allocated(device)
+    with profile(activities=activities, with_flops=True, profile_memory=device.type == "cpu") as prof:
+        _sync(device)
+        start = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        _sync(device)
+        wall = (time.perf_counter() - start) / calls
+    events = [e for e in prof.events() if e.device_type == torch.autograd.DeviceType.CPU]
+    self_us: dict[str, float] = {}
+    for e in events:
+        self_us[e.name] = self_us.get(e.name, 0.0) + e.self_cpu_time_total
+    parts = {"matmul": 0.0, "elementwise": 0.0, "other_ops": 0.0}
+    for name, us in self_us.items():
+        if name.startswith(("sam/", "[memory]")):
+            continue
+        parts["matmul" if name in MATMUL_OPS else "elementwise" if name in ELEMENTWISE_OPS else "other_ops"] += us
+    total_s = wall * calls
+    shares = {k: v / 1e6 / total_s for k, v in parts.items()}
+    shares["outside_ops"] = max(0.0, 1 - sum(shares.values()))
+    flops = sum(e.flops or 0 for e in events if e.name in MATMUL_OPS) / calls
+    labelled = {e.name: e.cpu_time_total for e in events if e.name.startswith("sam/")}
+    sam_parts = {
+        name: sum(e.cpu_time_total for e in events if e.name == name) / 1e6 / calls for name in sorted(labelled)
+    }
+    if device.type == "cuda":
+        peak = torch.cuda.max_memory_allocated(device) - start_mem
+    else:  # live bytes over time from every allocation and free the profiler saw
+        live = peak = 0
+        for e in sorted(events, key=lambda e: e.time_range.start):
+            live += e.self_cpu_memory_usage
+            peak = max(peak, live)
+    ranked = sorted(((us, n) for n, us in self_us.items() if not n.startswith(("sam/", "[memory]"))), reverse=True)
+    floor = flops / (peak_gflops * 1e9)
+    return {
+        "profiled_wall_s": wall,
+        "shares": shares,
+        "top_ops": [[n, us / 1e6 / total_s] for us, n in ranked[:6]],
+        "matmul_gflop": flops / 1e9,
+        "flop_floor_s": floor,
+        "sam_parts_s": sam_parts,
+        "peak_mib": peak / 2**20,
+    }
+
+
 def bench_tdmpc2(
     task: str = "dmc/dog-run",
     model_size: int = 5,
@@ -113,6 +209,7 @@ def bench_tdmpc2(
     device: str = "cpu",
     rho: float = 2.5e-5,
     compile: bool = False,
+    profile: bool = True,
 ) -> dict[str, Any]:
     dev = _prepare(threads, device)
     obs_dim, act_dim = _shapes(task)
@@ -138,8 +235,16 @@ def bench_tdmpc2(
     cases["act"] = lambda: plain.act(obs, t0=False, eval_mode=False)
     timed = time_interleaved(cases, repeats, warmup)
     off = timed["update_off"]["median_s"]
+    profiles: dict[str, Any] = {}
+    if profile:
+        peak = matmul_peak_gflops(dev)
+        for name, fn in cases.items():
+            profiles[name] = profile_case(fn, dev, peak)
+            profiles[name]["over_floor"] = timed[name]["median_s"] / max(profiles[name]["flop_floor_s"], 1e-12)
+        profiles["matmul_peak_gflops"] = peak
     return {
         "benchmark": "tdmpc2",
+        "profiles": profiles,
         **_machine(dev),
         "task": task,
         "obs_dim": obs_dim,

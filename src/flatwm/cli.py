@@ -104,7 +104,18 @@ def cmd_describe(overrides: Sequence[str]) -> int:
 
 
 BENCH_KEYS = {
-    "tdmpc2": {"task", "model_size", "batch_size", "repeats", "warmup", "threads", "device", "rho", "compile"},
+    "tdmpc2": {
+        "task",
+        "model_size",
+        "batch_size",
+        "repeats",
+        "warmup",
+        "threads",
+        "device",
+        "rho",
+        "compile",
+        "profile",
+    },
     "twister": {"task", "presets", "repeats", "warmup", "threads", "device", "rho"},
 }
 

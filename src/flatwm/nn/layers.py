@@ -18,39 +18,38 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 
-def _mish_parts(x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Mish(x), e = exp(min(x, 20)) and n + 2 (see :class:`_Mish`)."""
+def _mish_parts(x: Tensor) -> tuple[Tensor, Tensor]:
+    """Mish(x) and t = tanh(softplus(x)) = n / (n + 2) (see :class:`_Mish`)."""
     e = x.clamp(max=20.0).exp_()
     n = (e + 2).mul_(e)
-    den = n + 2
-    return n.mul_(x).div_(den), e, den
+    t = n.div_(n + 2)
+    return x * t, t
 
 
 class _Mish(torch.autograd.Function):
-    """Mish = x tanh(softplus(x)) = x n / (n + 2) with n = e (e + 2), e = exp(x): one exponential.
+    """Mish = x tanh(softplus(x)) = x t with t = n / (n + 2), n = e (e + 2), e = exp(x): one exponential.
 
     The ratio form keeps full relative precision for negative x, where x - 2x / (n + 2) would
-    cancel. e is computed from min(x, 20), beyond which n / (n + 2) is 1 in both precisions, so
-    nothing overflows. The derivative is n / (n + 2) + 4 x e (1 + e) / (n + 2)^2.
+    cancel. e is computed from min(x, 20), beyond which t is 1 in both precisions, so nothing
+    overflows. The derivative t + x sigmoid(x) (1 - t^2) is evaluated as t + sigmoid(x) (x - y t)
+    from the saved output y and t: four passes where ATen's backward takes one slow one.
     """
 
     @staticmethod
     def forward(ctx: Any, x: Tensor) -> Tensor:
-        y, e, den = _mish_parts(x)
-        ctx.save_for_backward(x, e, den)
+        y, t = _mish_parts(x)
+        ctx.save_for_backward(x, y, t)
         return y
 
     @staticmethod
     def backward(ctx: Any, grad: Tensor) -> Tensor:
-        x, e, den = ctx.saved_tensors
+        x, y, t = ctx.saved_tensors
         if torch.is_grad_enabled():  # double backward: the derivative as a differentiable function of x
             e = x.clamp(max=20.0).exp()
-            den = (e + 2) * e + 2
-            r = 1 / den
-            return grad * ((den - 2) * r + 4 * x * e * (1 + e) * r * r)
-        r = den.reciprocal()
-        k = (e + 1).mul_(e).mul_(x).mul_(r).mul_(4)  # 4 x e (1 + e) / (n + 2)
-        return k.add_(den).sub_(2).mul_(r).mul_(grad)
+            n = (e + 2) * e
+            t = n / (n + 2)
+            return grad * (t + torch.sigmoid(x) * (x - x * t * t))
+        return torch.addcmul(t, torch.sigmoid(x), torch.addcmul(x, y, t, value=-1)).mul_(grad)
 
 
 def mish(x: Tensor) -> Tensor:

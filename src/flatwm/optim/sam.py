@@ -279,11 +279,14 @@ def sam_objective(
         raise KeyError(f"scales name unknown loss terms {sorted(unknown)}; terms are {sorted(losses)}")
     weight = {k: float(scales.get(k, 1.0)) for k in losses}
     sam_loss = weighted_sum({k: losses[k] for k in names}, weight)
-    e = term_perturbation(sam_loss, params, rho, adaptive=adaptive, eta=eta)
+    # the labels let a profiler split SAM's extra cost (flatwm bench); they cost nothing otherwise
+    with torch.profiler.record_function("sam/ascent_gradient"):
+        e = term_perturbation(sam_loss, params, rho, adaptive=adaptive, eta=eta)
     at = dict(losses)
     stats: dict[str, float] = {}
     if e:
-        again = reevaluate(perturbed(params, e))
+        with torch.profiler.record_function("sam/reevaluate"):
+            again = reevaluate(perturbed(params, e))
         fresh = {names[0]: again} if isinstance(target, str) else dict(again)  # type: ignore[arg-type]
         if set(fresh) != set(names):
             raise KeyError(f"reevaluate returned terms {sorted(fresh)}, expected {sorted(names)}")

@@ -276,15 +276,44 @@ class Trainer:
     def _random_action(self) -> Tensor:
         return torch.from_numpy(self.rng.uniform(-1.0, 1.0, self.env.action_dim).astype(np.float32))
 
+    def _step_bar(self, initial: int) -> Any:
+        from tqdm import tqdm
+
+        desc = "seeding" if initial < self.seed_steps else "training"
+        return tqdm(
+            total=self.cfg.steps,
+            initial=initial,
+            desc=desc,
+            disable=not self.cfg.progress,
+            unit="step",
+            dynamic_ncols=True,
+        )
+
+    def _pretrain(self, bar: Any) -> Any:
+        """The burst of ``seed_steps`` updates when learning starts, with a bar of its own (updates
+        done / to do). The step bar is then started afresh: its rate and ETA measured on the fast
+        random steps, or across the burst, would say nothing about the planned steps to come."""
+        from tqdm import tqdm
+
+        with tqdm(
+            total=self.seed_steps,
+            desc="pretraining",
+            unit="update",
+            disable=bar.disable,
+            leave=False,
+            dynamic_ncols=True,
+        ) as burst:
+            for _ in range(self.seed_steps):
+                self.state.train_metrics = self.agent.update(self.buffer.sample(self.rng))
+                burst.update(1)
+        bar.close()
+        return self._step_bar(min(self.state.step, self.cfg.steps))
+
     def train(self) -> LoopState:
         cfg, s, env = self.cfg, self.state, self.env
         if s.complete:
             return s
-        from tqdm import tqdm
-
-        bar = tqdm(
-            total=cfg.steps, initial=min(s.step, cfg.steps), disable=not cfg.progress, unit="step", dynamic_ncols=True
-        )
+        bar = self._step_bar(min(s.step, cfg.steps))
         obs: Tensor | None = None
         done = True
         try:
@@ -327,9 +356,10 @@ class Trainer:
                     action = self._random_action()
                 obs, reward, done, s.last_info = env.step(action)
                 s.entries.append(_entry(obs, action, reward, s.last_info.get("terminated", 0.0)))
-                if s.step >= self.seed_steps:
-                    for _ in range(self.seed_steps if s.step == self.seed_steps else 1):
-                        s.train_metrics = self.agent.update(self.buffer.sample(self.rng))
+                if s.step == self.seed_steps:
+                    bar = self._pretrain(bar)
+                elif s.step > self.seed_steps:
+                    s.train_metrics = self.agent.update(self.buffer.sample(self.rng))
                 s.step += 1
                 if s.step <= cfg.steps:
                     bar.update(1)
