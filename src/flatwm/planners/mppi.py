@@ -33,9 +33,9 @@ def two_heads(num_q: int, generator: torch.Generator | None = None) -> list[int]
 
 
 @torch.no_grad()
-def estimate_value(wm: TDMPC2WorldModel, z: Tensor, actions: Tensor, discount: float) -> Tensor:
-    """Discounted predicted rewards of ``actions`` (H, N, A) from ``z`` (N, L) plus the terminal
-    value: the average of two random Q-heads at the policy's action. Returns (N, 1)."""
+def rollout(wm: TDMPC2WorldModel, z: Tensor, actions: Tensor, discount: float) -> tuple[Tensor, Tensor, Tensor]:
+    """The discounted predicted rewards of ``actions`` (H, N, A) from ``z`` (N, L), the
+    still-alive mask (1 without a termination head) and the final latents: (N, 1), (N, 1), (N, L)."""
     ret = torch.zeros(z.shape[0], 1, dtype=z.dtype, device=z.device)
     alive = torch.ones_like(ret)
     scale = 1.0
@@ -46,6 +46,18 @@ def estimate_value(wm: TDMPC2WorldModel, z: Tensor, actions: Tensor, discount: f
         scale *= discount
         if wm.termination_head is not None:
             alive = alive * (torch.sigmoid(wm.termination(z)) <= 0.5).to(alive)
+    return ret, alive, z
+
+
+@torch.no_grad()
+def terminal_value(
+    wm: TDMPC2WorldModel, ret: Tensor, alive: Tensor, z: Tensor, horizon: int, discount: float
+) -> Tensor:
+    """``ret`` plus the discounted terminal value: the average of two random Q-heads at the
+    policy's action in ``z``. Returns (N, 1)."""
+    scale = 1.0
+    for _ in range(horizon):  # discount^H as a running product, as the rewards were discounted
+        scale *= discount
     action, _ = wm.pi(z)
     return ret + scale * alive * wm.Q_value(z, action, two_heads(wm.dims.num_q), "avg")
 
@@ -80,10 +92,17 @@ def plan(
     if prev_mean is not None:
         mean[:-1] = prev_mean[1:]
     std = torch.full((h, a_dim), cfg.max_std, device=device, dtype=dtype)
+    # The policy's trajectories are the same in every iteration: their rewards are predicted once.
+    # Their terminal values are drawn afresh each iteration with the rest, in one batch, so the
+    # random draws are those of scoring all samples together.
+    fixed = rollout(wm, z[:n_pi], actions[:, :n_pi], discount) if n_pi > 0 else None
     for _ in range(cfg.iterations):
         noise = torch.randn(h, n - n_pi, a_dim, device=device, dtype=dtype)
         actions[:, n_pi:] = (mean.unsqueeze(1) + std.unsqueeze(1) * noise).clamp(-1, 1)
-        value = estimate_value(wm, z, actions, discount).nan_to_num(0)
+        parts = rollout(wm, z[n_pi:], actions[:, n_pi:], discount)
+        if fixed is not None:
+            parts = tuple(torch.cat(pair) for pair in zip(fixed, parts))
+        value = terminal_value(wm, *parts, h, discount).nan_to_num(0)
         elite_idx = torch.topk(value.squeeze(1), cfg.num_elites, dim=0).indices
         elite_value, elite_actions = value[elite_idx], actions[:, elite_idx]
         score = torch.exp(cfg.temperature * (elite_value - elite_value.max(0).values))
