@@ -59,6 +59,13 @@ def test_presets_fill_unset_keys_and_bad_values_are_refused() -> None:
         build(TwisterConfig, {"preset": "tiny", "heads": 3})
 
 
+def test_sam_defaults_to_the_dynamics_kl_at_the_papers_atari_radius() -> None:
+    # the paper integrates SAM "solely into the dynamics loss"; world_model stays as the ablation
+    cfg = build(TwisterConfig, {})
+    assert (cfg.sam.target, cfg.sam.rho) == ("dynamics", 1e-3)
+    assert build(TwisterConfig, {"sam.target": "world_model"}).sam.target == "world_model"
+
+
 def test_module_shapes() -> None:
     torch.manual_seed(0)
     d = SMALL

@@ -8,12 +8,12 @@ lambda-returns (gamma 0.997, lambda 0.95) normalised by an EMA of their 5-95 per
 a REINFORCE actor step with entropy 3e-4 and a two-hot critic step regularised towards an EMA
 (0.02) slow critic (both Adam lr 3e-5, clip 100).
 
-SAM (``sam.*``): ``target=world_model`` perturbs every world-model module along the gradient of
-the whole world-model loss and takes the gradient there (the paper's Atari setting, rho 1e-3);
-``target=dynamics`` perturbs the TSSM only and sharpens its own loss, the dynamics KL, whose
-second pass runs the TSSM alone. The second pass replays the random generator, so straight-through
-samples, dropout masks and crops are those of the first; imagination starts from the first pass's
-posteriors.
+SAM (``sam.*``): ``target=dynamics`` (default; the paper puts SAM "solely into the dynamics loss",
+rho 1e-3 on Atari) perturbs the TSSM only and sharpens its own loss, the dynamics KL, whose second
+pass runs the TSSM alone; ``target=world_model`` (the ablation) perturbs every world-model module
+along the gradient of the whole world-model loss and takes the gradient there. The second pass
+replays the random generator, so straight-through samples, dropout masks and crops are those of
+the first; imagination starts from the first pass's posteriors.
 """
 
 from __future__ import annotations
@@ -156,7 +156,8 @@ class TwisterConfig(RunConfig):
     precision: str = option("fp32", "fp32, or bf16 autocast (for GPUs)")
     compile: bool = option(False, "torch.compile the world-model loss and the imagination step (GPUs)")
     sam: SAMConfig = option(
-        SAMConfig(rho=-1.0, target="world_model"), "SAM on the world model (sam.rho=-1: the paper's 1e-3)"
+        SAMConfig(rho=-1.0, target="dynamics"),
+        "SAM on the TSSM's dynamics KL (sam.target=world_model: on the whole world-model loss; sam.rho=-1: 1e-3)",
     )
 
     def __post_init__(self) -> None:
