@@ -81,10 +81,12 @@ def test_report_command_writes_markdown_and_figure(tmp_path: Path) -> None:
     assert main(["report", str(tmp_path / "nothing")]) == 2
 
 
-def fake_twister_run(root: Path, game: str, seed: int, rho: float, score: float) -> Path:
-    run_dir = root / f"{game}-{rho}-{seed}"
+def fake_twister_run(
+    root: Path, game: str, seed: int, rho: float, score: float, target: str = "dynamics"
+) -> Path:
+    run_dir = root / f"{game}-{rho}-{target}-{seed}"
     run_dir.mkdir(parents=True)
-    sam = {"rho": rho, "target": "world_model"}
+    sam = {"rho": rho, "target": target}
     (run_dir / "config.json").write_text(
         json.dumps({"agent": "twister", "task": f"atari/{game}", "seed": seed, "sam": sam})
     )
@@ -105,7 +107,9 @@ def test_atari_section_normalises_aggregates_and_compares(tmp_path: Path) -> Non
             fake_twister_run(tmp_path, game, seed, 0.0, base[seed - 1])
             fake_twister_run(tmp_path, game, seed, 1e-3, sam[seed - 1])
     records = load_runs([tmp_path])
-    assert {r.method for r in records} == {"twister", "twister_sam"}  # world_model is TWISTER's default target
+    assert {r.method for r in records} == {"twister", "twister_sam"}  # dynamics is TWISTER's default target
+    ablation = fake_twister_run(tmp_path / "ablation", "Pong", 1, 1e-3, 0.0, target="world_model")
+    assert {r.method for r in load_runs([ablation])} == {"twister_sam[world_model]"}
     cells = returns_table(records)
     games = ["Boxing", "Pong"]
     m = hns_matrix(cells, "twister_sam", games, 3)

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 # each agent's default sam.target, the paper's setting for it
-DEFAULT_TARGETS = {"tdmpc2": "dynamics", "twister": "world_model"}
+DEFAULT_TARGETS = {"tdmpc2": "dynamics", "twister": "dynamics"}
 
 
 @dataclass
@@ -33,7 +33,7 @@ class RunRecord:
     def method(self) -> str:
         """The paper's method names: ``tdmpc2`` (no SAM) and ``tdmpc2_sam``, ``twister`` and
         ``twister_sam``; SAM on another target than the agent's default is named after it
-        (``tdmpc2_sam[policy]``, ``twister_sam[dynamics]``)."""
+        (``tdmpc2_sam[policy]``, ``twister_sam[world_model]``)."""
         if not self.sam.get("rho"):
             return self.agent
         default = DEFAULT_TARGETS.get(self.agent, "dynamics")
