@@ -6,7 +6,7 @@ tasks: [atari/Pong, atari/Breakout]
 seeds: [1, 2]
 variants:
   - {name: twister, overrides: {sam.rho: 0.0}}
-  - {name: twister_sam, overrides: {sam.rho: 1.0e-3, sam.target: world_model}}
+  - {name: twister_sam, overrides: {sam.rho: 1.0e-3, sam.target: dynamics}}
 overrides:
   preset: tiny
   steps: 5000

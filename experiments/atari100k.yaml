@@ -1,5 +1,6 @@
-# The paper's Table 1: TWISTER vs TWISTER+SAM (rho 1e-3 on the world model) on the 19 Atari-100k
-# games the paper reports, 100k steps (400k frames), 100 greedy evaluation episodes at the end, 5 seeds.
+# The paper's Table 1: TWISTER vs TWISTER+SAM (rho 1e-3 on the TSSM's dynamics KL) on the 19 Atari-100k
+# games the paper reports, 100k updates after the prefill (400k frames), 100 greedy evaluation
+# episodes every 10k of them (the official cadence), 5 seeds.
 # All 26 games are available as atari/<Game>.
 name: atari100k
 agent: twister
@@ -10,11 +11,11 @@ tasks: [atari/Alien, atari/Amidar, atari/Assault, atari/Asterix, atari/BankHeist
 seeds: [1, 2, 3, 4, 5]
 variants:
   - {name: twister, overrides: {sam.rho: 0.0}}
-  - {name: twister_sam, overrides: {sam.rho: 1.0e-3, sam.target: world_model}}
+  - {name: twister_sam, overrides: {sam.rho: 1.0e-3, sam.target: dynamics}}
 overrides:
   preset: paper
   steps: 100000
-  eval_freq: 100000
+  eval_freq: 10000
   eval_episodes: 100
   checkpoint_freq: 10000
   progress: false

@@ -15,10 +15,12 @@ import torch
 
 pytest.importorskip("ale_py")
 
-from flatwm.agents.twister import TwisterAgent, TwisterConfig  # noqa: E402
+from flatwm.agents.twister import TwisterAgent, TwisterConfig, make_agent  # noqa: E402
 from flatwm.config import build  # noqa: E402
+from flatwm.envs.atari import AtariEnv  # noqa: E402
 from flatwm.train import checkpoint  # noqa: E402
 from flatwm.train.run import train  # noqa: E402
+from flatwm.train.stream import StreamTrainer  # noqa: E402
 
 TINY = {
     "agent": "twister",
@@ -39,6 +41,9 @@ TINY = {
     "progress": False,
     "threads": 1,
 }
+# Pong's random-action episodes outlast these runs: the prefill of 20 windows of 16 is the reset
+# and 34 steps, the 34th trained on, so a run of `steps` trained steps ends at env_step steps + 33
+PREFILL_STEPS = 20 + 16 - 3
 CLOCK = {"elapsed_time", "steps_per_second", "time/world_model_s", "time/actor_critic_s"}  # wall times
 
 
@@ -59,7 +64,8 @@ def test_tiny_twister_trains_on_pong_with_sam_off_and_on(tmp_path: Path, rho: fl
     meta = json.loads((run_dir / "meta.json").read_text())
     assert meta["description"]["parameters"]["world_model"] > 0
     (ev,) = rows(run_dir / "eval.csv")
-    assert ev["step"] == "200" and -21 <= float(ev["episode_reward"]) <= 21
+    assert ev["step"] == "200" and ev["env_step"] == str(200 + PREFILL_STEPS) and ev["updates"] == "200"
+    assert -21 <= float(ev["episode_reward"]) <= 21
     assert float(ev["episode_hns"]) == pytest.approx((float(ev["episode_reward"]) + 20.7) / 35.3)
     last = rows(run_dir / "train.csv")[-1]
     for key in (
@@ -76,6 +82,25 @@ def test_tiny_twister_trains_on_pong_with_sam_off_and_on(tmp_path: Path, rho: fl
     assert ("sam/sharpness" in last) == (rho > 0)
     (v,) = rows(run_dir / "value_error.csv")
     assert float(v["abs_error"]) == pytest.approx(abs(float(v["v_hat"]) - float(v["v_mc"])))
+
+
+def test_a_run_of_short_episodes_makes_its_updates_evaluates_on_cadence_and_evicts_nothing(tmp_path: Path) -> None:
+    # as the official schedule: `steps` updates after the prefill, an evaluation every `eval_freq`
+    # of them, and a replay that keeps every step however many episode resets it also holds
+    cfg = config(tmp_path, steps=48, prefill=2, eval_freq=16, eval_episodes=1)
+    env = AtariEnv("Pong", cfg.seed, max_frames=8)  # episodes of 2 steps (time limit of 8 frames)
+    torch.manual_seed(cfg.seed)
+    agent = make_agent(cfg, env, torch.device("cpu"))
+    trainer = StreamTrainer(cfg, env, agent, tmp_path, torch.device("cpu"))
+    state = trainer.train()
+    env.close()
+    # 17 entries (2 windows of 16) at the 11th environment step, the first trained on
+    assert agent.updates == 48 and state.step == 48 and state.env_step == 48 + 10
+    buffer = trainer.buffer
+    assert state.episode == 29 and buffer.total == state.env_step + state.episode  # every step, and a reset per episode
+    assert buffer.total <= buffer.capacity  # nothing evicted (a ring of steps + seq_len + prefill would have)
+    evals = [(r["step"], r["updates"]) for r in rows(tmp_path / "eval.csv")]
+    assert evals == [("16", "16"), ("32", "32"), ("48", "48")]
 
 
 def test_killed_run_resumes_to_the_same_result(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -130,5 +155,6 @@ def test_diagnose_a_twister_run(tmp_path: Path) -> None:
     assert (run_dir / OUTPUT).exists()
     top = result["hessian_top_eigenvalues"]
     assert len(top) == 2 and all(len(e) == 2 and e[0] >= e[1] for e in top)
-    assert result["bound"]["n"] == 61 and result["bound"]["l_hat"] > 0  # the steps in the replay, the mean KL
+    # the entries in the replay (the prefill's steps, the trained steps, the reset), the mean KL
+    assert result["bound"]["n"] == 60 + PREFILL_STEPS + 1 and result["bound"]["l_hat"] > 0
     assert result["measured_value_error"] is not None

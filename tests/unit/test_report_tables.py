@@ -81,9 +81,7 @@ def test_report_command_writes_markdown_and_figure(tmp_path: Path) -> None:
     assert main(["report", str(tmp_path / "nothing")]) == 2
 
 
-def fake_twister_run(
-    root: Path, game: str, seed: int, rho: float, score: float, target: str = "dynamics"
-) -> Path:
+def fake_twister_run(root: Path, game: str, seed: int, rho: float, score: float, target: str = "dynamics") -> Path:
     run_dir = root / f"{game}-{rho}-{target}-{seed}"
     run_dir.mkdir(parents=True)
     sam = {"rho": rho, "target": target}

@@ -107,8 +107,10 @@ PRECISIONS = {"fp32": None, "bf16": torch.bfloat16}
 class TwisterConfig(RunConfig):
     agent: str = option("twister", "which agent to train")
     task: str = option("atari/Pong", "atari/<Game>: one of the 26 Atari-100k games")
-    steps: int = option(100_000, "environment steps (agent decisions; 4 frames each) to train for")
-    eval_freq: int = option(100_000, "evaluate every this many steps (at the next episode boundary)")
+    steps: int = option(
+        100_000, "environment steps (agent decisions; 4 frames each) after the prefill, each one trained on"
+    )
+    eval_freq: int = option(10_000, "evaluate every this many trained steps (at the next episode boundary)")
     eval_episodes: int = option(100, "greedy episodes per evaluation")
     preset: str = option("paper", "paper: the published model; tiny: a small one for CPUs (same code)")
     # training (official names in comments)
@@ -131,7 +133,7 @@ class TwisterConfig(RunConfig):
     critic_lr: float = option(3e-5, "critic Adam learning rate")
     critic_eps: float = option(1e-5, "critic Adam epsilon")
     critic_clip: float = option(100.0, "critic gradient-norm clip")
-    buffer_size: int = option(1_000_000, "replay capacity in steps")
+    buffer_size: int = option(1_000_000, "replay capacity in entries (steps and resets); a run holds all of its own")
     prefill: int = option(100, "random-action steps until this many windows can be sampled (official: 100)")
     train_ratio: int = option(1, "updates per environment step after the prefill")
     # loss weights

@@ -2,9 +2,13 @@
 
 Every step is appended to a :class:`StreamBuffer` as it happens. Until ``prefill`` windows can
 be sampled, actions are uniformly random; after that the agent acts (sampling) and updates
-``train_ratio`` times per environment step. At an episode boundary: evaluate if due (greedy
-episodes on the same environment, with the human-normalised score when the suite has one), log
-the finished episode. Checkpoints are taken every ``checkpoint_freq`` steps, mid-episode too
+``train_ratio`` times per environment step, for ``steps`` steps: as the official schedule, the
+run makes ``steps`` updates after the prefill (at ``train_ratio=1``), and its replay is sized so
+that no step is ever evicted. ``step`` (in the logs and checkpoints) counts these trained steps,
+``env_step`` every environment step, the prefill's too. At an episode boundary: evaluate if due
+(every ``eval_freq`` trained steps; greedy episodes on the same environment, with the
+human-normalised score when the suite has one), log the finished episode. Checkpoints are taken
+every ``checkpoint_freq`` trained steps, mid-episode too
 (Atari episodes run up to 27,000 steps), and hold everything needed to continue bit for bit:
 agent (with its running attention context), replay, counters, the current observation, every
 random generator and the emulator's state.
@@ -28,7 +32,8 @@ from flatwm.train.loop import evaluate_and_log, open_logger, restore_loop, save_
 
 @dataclass
 class StreamState:
-    step: int = 0
+    step: int = 0  # environment steps after the prefill, each followed by train_ratio updates
+    env_step: int = 0  # every environment step
     episode: int = 0
     eval_next: bool = False
     next_checkpoint: int = 0
@@ -46,7 +51,9 @@ class StreamState:
 class StreamTrainer:
     def __init__(self, cfg: Any, env: Any, agent: Any, run_dir: Path, device: torch.device) -> None:
         self.cfg, self.env, self.agent, self.run_dir, self.device = cfg, env, agent, run_dir, device
-        capacity = max(min(cfg.buffer_size, cfg.steps + cfg.seq_len + cfg.prefill), cfg.seq_len)
+        # the prefill ends within prefill + seq_len entries, and each trained step adds at most two
+        # (an episode's reset, then the step): nothing is evicted within a run unless buffer_size says
+        capacity = max(min(cfg.buffer_size, 2 * cfg.steps + cfg.prefill + cfg.seq_len), cfg.seq_len)
         self.buffer = StreamBuffer(capacity, cfg.seq_len, tuple(env.obs_shape), env.action_dim)
         self.rng = np.random.default_rng(cfg.seed)
         self.state = StreamState(next_checkpoint=cfg.checkpoint_freq)
@@ -71,6 +78,8 @@ class StreamTrainer:
         s = self.state
         return {
             "step": s.step,
+            "env_step": s.env_step,
+            "updates": self.agent.updates,
             "episode": s.episode,
             "elapsed_time": elapsed,
             "steps_per_second": s.step / max(elapsed, 1e-9),
@@ -124,13 +133,14 @@ class StreamTrainer:
                 self.buffer.add(s.obs, action, reward, info["terminated"], is_first=False)
                 s.episode_return += reward
                 s.episode_length += 1
-                s.step += 1
-                bar.update(1)
-                if s.step % cfg.eval_freq == 0:
-                    s.eval_next = True
+                s.env_step += 1
                 if self.buffer.windows >= cfg.prefill:
                     for _ in range(cfg.train_ratio):
                         s.train_metrics = self.agent.update(self.buffer.sample(self.rng, cfg.batch_size))
+                    s.step += 1
+                    bar.update(1)
+                    if s.step % cfg.eval_freq == 0:
+                        s.eval_next = True
                 if s.step >= cfg.steps:
                     s.done = True  # the run ends mid-episode: log that episode as it stands
             s.complete = True
