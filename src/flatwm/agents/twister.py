@@ -8,12 +8,12 @@ lambda-returns (gamma 0.997, lambda 0.95) normalised by an EMA of their 5-95 per
 a REINFORCE actor step with entropy 3e-4 and a two-hot critic step regularised towards an EMA
 (0.02) slow critic (both Adam lr 3e-5, clip 100).
 
-SAM (``sam.*``): ``target=world_model`` perturbs every world-model module along the gradient of
-the whole world-model loss and takes the gradient there (the paper's Atari setting, rho 1e-3);
-``target=dynamics`` perturbs the TSSM only and sharpens its own loss, the dynamics KL, whose
-second pass runs the TSSM alone. The second pass replays the random generator, so straight-through
-samples, dropout masks and crops are those of the first; imagination starts from the first pass's
-posteriors.
+SAM (``sam.*``): ``target=dynamics`` (default; the paper puts SAM "solely into the dynamics loss",
+rho 1e-3 on Atari) perturbs the TSSM only and sharpens its own loss, the dynamics KL, whose second
+pass runs the TSSM alone; ``target=world_model`` (the ablation) perturbs every world-model module
+along the gradient of the whole world-model loss and takes the gradient there. The second pass
+replays the random generator, so straight-through samples, dropout masks and crops are those of
+the first; imagination starts from the first pass's posteriors.
 """
 
 from __future__ import annotations
@@ -107,8 +107,10 @@ PRECISIONS = {"fp32": None, "bf16": torch.bfloat16}
 class TwisterConfig(RunConfig):
     agent: str = option("twister", "which agent to train")
     task: str = option("atari/Pong", "atari/<Game>: one of the 26 Atari-100k games")
-    steps: int = option(100_000, "environment steps (agent decisions; 4 frames each) to train for")
-    eval_freq: int = option(100_000, "evaluate every this many steps (at the next episode boundary)")
+    steps: int = option(
+        100_000, "environment steps (agent decisions; 4 frames each) after the prefill, each one trained on"
+    )
+    eval_freq: int = option(10_000, "evaluate every this many trained steps (at the next episode boundary)")
     eval_episodes: int = option(100, "greedy episodes per evaluation")
     preset: str = option("paper", "paper: the published model; tiny: a small one for CPUs (same code)")
     # training (official names in comments)
@@ -131,7 +133,7 @@ class TwisterConfig(RunConfig):
     critic_lr: float = option(3e-5, "critic Adam learning rate")
     critic_eps: float = option(1e-5, "critic Adam epsilon")
     critic_clip: float = option(100.0, "critic gradient-norm clip")
-    buffer_size: int = option(1_000_000, "replay capacity in steps")
+    buffer_size: int = option(1_000_000, "replay capacity in entries (steps and resets); a run holds all of its own")
     prefill: int = option(100, "random-action steps until this many windows can be sampled (official: 100)")
     train_ratio: int = option(1, "updates per environment step after the prefill")
     # loss weights
@@ -156,7 +158,8 @@ class TwisterConfig(RunConfig):
     precision: str = option("fp32", "fp32, or bf16 autocast (for GPUs)")
     compile: bool = option(False, "torch.compile the world-model loss and the imagination step (GPUs)")
     sam: SAMConfig = option(
-        SAMConfig(rho=-1.0, target="world_model"), "SAM on the world model (sam.rho=-1: the paper's 1e-3)"
+        SAMConfig(rho=-1.0, target="dynamics"),
+        "SAM on the TSSM's dynamics KL (sam.target=world_model: on the whole world-model loss; sam.rho=-1: 1e-3)",
     )
 
     def __post_init__(self) -> None:
