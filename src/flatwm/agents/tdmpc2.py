@@ -411,6 +411,8 @@ class TDMPC2Agent:
         total.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.pi_head.parameters(), cfg.grad_clip_norm)
         self.pi_optim.step()
+        # as official: else the next update's world-model clip norm (over all parameters) counts it
+        self.pi_optim.zero_grad(set_to_none=True)
         return {
             "pi_loss": float(loss.detach()),
             "pi_grad_norm": float(grad_norm),

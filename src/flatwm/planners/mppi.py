@@ -91,7 +91,8 @@ def plan(
         mean = (score.unsqueeze(0) * elite_actions).sum(1) / (score.sum(0) + 1e-9)
         std = ((score.unsqueeze(0) * (elite_actions - mean.unsqueeze(1)) ** 2).sum(1) / (score.sum(0) + 1e-9)).sqrt()
         std = std.clamp(cfg.min_std, cfg.max_std)
-    # one elite by its score (the official Gumbel-max draw is a categorical sample)
+    # one elite by its score: the official Gumbel-max draw, and torch's multinomial takes the argmax
+    # of p / Exp(1) over the same exponential draws, so equal seeds pick the same elite
     choice = torch.multinomial(score.squeeze(1), 1)
     action = elite_actions[0, choice[0]]
     if not eval_mode:

@@ -1,0 +1,219 @@
+"""flatwm's TD-MPC2 against golden values recorded from the official code itself.
+
+``tests/data/tdmpc2_official/record_golden.py`` ran the official TD-MPC2 (commit e9f5932) in
+float64 on a small model it saved with its own ``TDMPC2.save``; here those weights go through
+flatwm's converter and flatwm's update, planner and value estimate must give the official
+numbers. Both sides draw in the same order from the same seeded CPU generator (dropout is off
+in the recorded model, the one draw that is made differently: a vmapped ensemble against a loop
+over heads), so the computations are the same ones in a different order of floating-point
+operations: they agree to ~1e-13 after three Adam steps, and 1e-10 leaves room for BLAS
+differences between machines while catching any change of the algorithm (item 1's stale policy
+gradient moves the clipped update by ~1e-3).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+from torch import Tensor
+
+from flatwm.agents.tdmpc2 import TDMPC2Agent, TDMPC2Config
+from flatwm.config import build
+from flatwm.planners.mppi import estimate_value, plan
+from flatwm.world_models.tdmpc2_official import from_official, load_official, load_official_file
+
+DATA = Path(__file__).parents[1] / "data" / "tdmpc2_official"
+OBS, ACT, EPISODE_LENGTH = 24, 6, 500
+TINY = {
+    "model_size": 1,
+    "enc_dim": 32,
+    "mlp_dim": 32,
+    "latent_dim": 16,
+    "num_q": 3,
+    "dropout": 0.0,
+    "batch_size": 16,
+    "sam.rho": 0.0,
+}
+TOL = 1e-10
+# logged by both; the official also logs termination_loss (0 here) and pi_scaled_entropy
+INFO_KEYS = (
+    "consistency_loss",
+    "reward_loss",
+    "value_loss",
+    "total_loss",
+    "grad_norm",
+    "pi_loss",
+    "pi_grad_norm",
+    "pi_scale",
+)
+
+
+@pytest.fixture(scope="module")
+def golden() -> dict[str, Any]:
+    return torch.load(DATA / "golden.pt", weights_only=True)
+
+
+def official_agent(**overrides: Any) -> TDMPC2Agent:
+    cfg = build(TDMPC2Config, {"task": "dmc/walker-walk", **TINY, **overrides})
+    agent = TDMPC2Agent(cfg, OBS, ACT, EPISODE_LENGTH, episodic=False, device=torch.device("cpu"))
+    agent.model.double()
+    agent.scale.value = agent.scale.value.double()
+    load_official_file(agent.model, DATA / "official_tiny.pt")
+    return agent
+
+
+def as_official(tensors: dict[str, Tensor], state: dict[str, Any] | None = None) -> dict[str, Tensor]:
+    """flatwm's tensors under the names of the official ``state`` (default: the recorded model's),
+    the Q-heads stacked again."""
+    _, source = from_official(state or torch.load(DATA / "official_tiny.pt", weights_only=True))
+    grouped: dict[str, list[Tensor]] = {}
+    for key, official in source.items():
+        if key in tensors:
+            grouped.setdefault(official.partition("[")[0], []).append(tensors[key])
+    return {k: torch.stack(v) if k.startswith("_") and "Qs" in k else v[0] for k, v in grouped.items()}
+
+
+def stats(t: Tensor) -> Tensor:
+    """The recorder's statistics: sum, sum of |x|, L2 norm and the first 8 entries."""
+    flat = t.detach().double().flatten()
+    head = torch.zeros(8, dtype=torch.float64)
+    head[: min(8, flat.numel())] = flat[:8]
+    return torch.cat([torch.stack([flat.sum(), flat.abs().sum(), flat.norm()]), head])
+
+
+def assert_table(ours: dict[str, Tensor], table: dict[str, Any], what: str) -> None:
+    assert sorted(ours) == sorted(table["names"]), what
+    for name, row in zip(table["names"], table["stats"]):
+        err = (stats(ours[name]) - row).abs().max().item()
+        assert err <= TOL * max(1.0, row.abs().max().item()), f"{what} {name}: off by {err:.3g}"
+
+
+def test_converter_loads_the_official_weights_into_every_tensor() -> None:
+    state = torch.load(DATA / "official_tiny.pt", weights_only=True)
+    agent = official_agent()
+    official = state["model"]
+    ours = as_official(agent.model.state_dict(), state)
+    assert sorted(ours) == sorted(
+        k
+        for k in official
+        if not k.startswith(("_detach_Qs_params", "log_std"))
+        and not k.endswith("__device")
+        and not k.endswith("__batch_size")
+    )
+    for key, value in ours.items():
+        assert torch.equal(value, official[key].double()), key
+
+
+@pytest.mark.parametrize("clip", ["20.0", "0.5"])
+def test_updates_match_the_official_code(golden: dict[str, Any], clip: str) -> None:
+    """Three updates from the official weights: the logged losses and norms, the gradients each
+    optimizer steps with and every weight afterwards. At clip 0.5 the clip is active, so a
+    stale policy gradient in the world model's clip norm (issue 11, item 1) shows."""
+    agent = official_agent(grad_clip_norm=float(clip))
+    names = {id(p): n for n, p in agent.model.named_parameters()}
+    seen: list[dict[str, Tensor]] = []
+
+    def recording(optim: torch.optim.Optimizer) -> None:
+        step = optim.step
+
+        def wrapped(*args: Any, **kwargs: Any) -> Any:
+            seen[-1].update({names[id(p)]: p.grad.clone() for g in optim.param_groups for p in g["params"]})
+            return step(*args, **kwargs)
+
+        optim.step = wrapped  # type: ignore[method-assign]
+
+    recording(agent.optim)
+    recording(agent.pi_optim)
+    recorded = golden["updates"][clip]
+    torch.manual_seed(7)
+    for i, batch in enumerate(golden["batches"]):
+        seen.append({})
+        info = agent.update({k: v.double() for k, v in batch.items()})
+        for key in INFO_KEYS:
+            want = recorded["infos"][i][key]
+            assert abs(info[key] - want) <= TOL * max(1.0, abs(want)), f"update {i} {key}: {info[key]!r} != {want!r}"
+        assert_table(as_official(seen[i]), recorded["grads"][i], f"update {i} gradient of")
+    state = agent.model.state_dict()
+    params = recorded["params"]
+    detached = [n for n in params["names"] if n.startswith("_detach_Qs_params.")]
+    ours = as_official(state)
+    # the official model keeps a second view of the live Q-heads; flatwm has one
+    ours.update({n: ours["_Qs.params." + n.removeprefix("_detach_Qs_params.")] for n in detached})
+    assert_table(ours, params, "weight")
+
+
+def test_mppi_plans_the_official_actions(golden: dict[str, Any]) -> None:
+    """Three decisions (two with exploration noise, one greedy), each warm-started from the last:
+    the same seed draws the same samples, elites and final choice as the official planner."""
+    agent = official_agent()
+    recorded = golden["plans"]
+    torch.manual_seed(11)
+    mean = None
+    for t, eval_mode in enumerate(recorded["eval_mode"]):
+        z = agent.model.encode(golden["plan_obs"][t].double().unsqueeze(0))
+        action, mean = plan(agent.model, z, mean, agent.mppi, agent.discount, eval_mode)
+        assert (action - recorded["actions"][t]).abs().max() <= TOL, f"decision {t}"
+        assert (mean - recorded["means"][t]).abs().max() <= TOL, f"decision {t}"
+
+
+def test_value_estimates_match_the_official_code(golden: dict[str, Any]) -> None:
+    agent = official_agent()
+    with torch.no_grad():
+        z = agent.model.encode(golden["plan_obs"][0].double().unsqueeze(0)).expand(agent.cfg.num_samples, -1)
+        torch.manual_seed(13)
+        values = estimate_value(agent.model, z, golden["value_grid"].double() / 64, agent.discount).squeeze(1)
+    assert (values - golden["values"]).abs().max() <= TOL
+    assert golden["values"].std() > 0.01  # the sequences are told apart
+
+
+def layout_state(size: str, obs: int = OBS) -> dict[str, Any]:
+    """An official state dict at ``size`` with every tensor a distinct constant."""
+    shapes = json.loads((DATA / "layouts.json").read_text())[size]
+    model = {k: torch.full(s, float(i)) for i, (k, s) in enumerate(sorted(shapes.items()))}
+    model["log_std_min"], model["log_std_dif"] = torch.tensor(-10), torch.tensor(12)
+    if obs != OBS:
+        model["_encoder.state.0.weight"] = torch.zeros(model["_encoder.state.0.weight"].shape[0], obs)
+    return {"model": model}
+
+
+@pytest.mark.parametrize("size", ["1", "5"])
+def test_full_size_official_layouts_load(size: str) -> None:
+    state = layout_state(size)
+    cfg = build(TDMPC2Config, {"task": "dmc/walker-walk", "model_size": int(size)})
+    agent = TDMPC2Agent(cfg, OBS, ACT, EPISODE_LENGTH, episodic=False, device=torch.device("cpu"))
+    load_official(agent.model, state, "layout")
+    ours = as_official(agent.model.state_dict(), state)
+    for key, value in ours.items():
+        assert torch.equal(value, state["model"][key]), key
+
+
+def test_a_mismatch_names_both_shapes() -> None:
+    agent = TDMPC2Agent(
+        build(TDMPC2Config, {"task": "dmc/walker-walk", "model_size": 1}),
+        OBS,
+        ACT,
+        EPISODE_LENGTH,
+        False,
+        torch.device("cpu"),
+    )
+    with pytest.raises(
+        ValueError,
+        match=r"_encoder\.state\.1\.weight has shape \(512, 256\) where encoder\.1\.weight needs \(128, 256\)",
+    ):
+        load_official(agent.model, layout_state("5"), "size5.pt")
+    with pytest.raises(ValueError, match=r"shape \(256, 5\) where encoder\.0\.weight needs \(256, 24\).*obs_dim=5"):
+        load_official(agent.model, layout_state("1", obs=5), "cartpole.pt")
+    episodic = TDMPC2Agent(
+        build(TDMPC2Config, {"task": "dmc/walker-walk", "model_size": 1}),
+        OBS,
+        ACT,
+        EPISODE_LENGTH,
+        True,
+        torch.device("cpu"),
+    )
+    with pytest.raises(ValueError, match="lacks a termination head: pass episodic=false"):
+        load_official(episodic.model, layout_state("1"), "x.pt")
