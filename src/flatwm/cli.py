@@ -55,35 +55,49 @@ def cmd_eval(overrides: Sequence[str]) -> int:
     from flatwm.train.loop import evaluate
     from flatwm.train.run import setup
     from flatwm.train.video import check_can_record
+    from flatwm.world_models.tdmpc2_official import is_official, load_official
 
     values = parse_overrides(overrides)
     if "checkpoint" not in values:
-        raise ConfigError("flatwm eval needs checkpoint=PATH (a run's checkpoint.pt or its directory)")
+        raise ConfigError(
+            "flatwm eval needs checkpoint=PATH (a run's checkpoint.pt or its directory, or an official TD-MPC2 .pt)"
+        )
     path = Path(str(values.pop("checkpoint")))
     path = path / checkpoint.CHECKPOINT if path.is_dir() else path
     state = checkpoint.load(path)
-    saved = dict(state["config"])
-    module = agent_module(saved["agent"])
     video = Path(str(values.pop("video"))) if "video" in values else None
-    allowed = {"eval_episodes", "seed", "device", "threads"}
-    bad = set(values) - allowed
-    if bad:
-        raise ConfigError(f"flatwm eval accepts {sorted(allowed | {'video'})} besides checkpoint=, got {sorted(bad)}")
-    saved.update(values)
-    cfg = from_dict(module.Config, saved)
+    official = is_official(state)
+    if official:  # the weights alone: the task and the model's keys come from the command line
+        if "task" not in values:
+            raise ConfigError(
+                "an official TD-MPC2 checkpoint does not record its task: pass task=dmc/<domain>-<task> "
+                "(and model_size=N unless 5)"
+            )
+        if values.get("agent", "tdmpc2") != "tdmpc2":
+            raise ConfigError(f"{path} is an official TD-MPC2 checkpoint, not one for agent={values['agent']}")
+        cfg = build(agent_module("tdmpc2").Config, values)
+        step = None
+    else:
+        saved = dict(state["config"])
+        allowed = {"eval_episodes", "seed", "device", "threads"}
+        bad = set(values) - allowed
+        if bad:
+            raise ConfigError(f"flatwm eval accepts {sorted(allowed | {'video'})} besides checkpoint=, got {sorted(bad)}")
+        saved.update(values)
+        cfg = from_dict(agent_module(saved["agent"]).Config, saved)
+        step = state["loop"]["step"]
     env, agent, _ = setup(cfg)
     try:
         if video is not None:
             check_can_record(env)
-        agent.load_state_dict(state["agent"])
+        if official:
+            load_official(agent.model, state, str(path))
+        else:
+            agent.load_state_dict(state["agent"])
         summary, values_rows = evaluate(agent, env, cfg.eval_episodes, agent.discount, video)
     finally:
         env.close()
-    print(
-        json.dumps(
-            {"checkpoint": str(path), "step": state["loop"]["step"], **summary, "value_error": values_rows}, indent=2
-        )
-    )
+    print(json.dumps({"checkpoint": str(path), "step": step, **summary, "value_error": values_rows}, indent=2))
     return 0
 
 
@@ -273,7 +287,11 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 COMMANDS = {
     "train": (cmd_train, "train an agent: flatwm train agent=tdmpc2 task=dmc/dog-run [key=value ...]"),
-    "eval": (cmd_eval, "evaluate a checkpoint: flatwm eval checkpoint=PATH [eval_episodes=N seed=S video=OUT.mp4]"),
+    "eval": (
+        cmd_eval,
+        "evaluate a checkpoint: flatwm eval checkpoint=PATH [eval_episodes=N seed=S video=OUT.mp4]; "
+        "an official TD-MPC2 .pt also takes task=... [model_size=N]",
+    ),
     "describe": (cmd_describe, "print shapes and parameter counts: flatwm describe agent=tdmpc2 task=dmc/dog-run"),
     "render": (
         cmd_render,

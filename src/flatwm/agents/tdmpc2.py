@@ -94,6 +94,9 @@ class TDMPC2Config(RunConfig):
     simnorm_dim: int = option(8, "SimNorm group size")
     episodic: str = option("auto", "termination head: true, false, or auto (from the environment)")
     compile: bool = option(False, "torch.compile each network (worth it on GPUs; off by default on CPU)")
+    init: str = option(
+        "", "start from an official TD-MPC2 checkpoint (.pt): its world model and policy, fresh optimizers"
+    )
     # SAM
     sam: SAMConfig = option(SAMConfig(rho=-1.0), "SAM on one part of training (sam.rho=-1: the paper's radius)")
 

@@ -14,6 +14,7 @@ from flatwm.train.allocator import keep_freed_memory
 from flatwm.train.loop import write_run_files
 from flatwm.train.seeding import set_seed
 from flatwm.train.video import check_can_record
+from flatwm.world_models.tdmpc2_official import load_official_file
 
 
 def resolve_device(name: str) -> torch.device:
@@ -62,6 +63,8 @@ def train(cfg: Any) -> Path:
     try:
         if cfg.save_video:
             check_can_record(env)  # before anything is written
+        if getattr(cfg, "init", "") and not cfg.resume:  # a resumed run has its own weights
+            load_official_file(agent.model, Path(cfg.init))
         module = agent_module(cfg.agent)
         if not cfg.resume:
             write_run_files(run_dir, cfg, device, {"description": module.describe(cfg, env, agent)})
