@@ -28,7 +28,10 @@ def test_eval_takes_an_official_checkpoint_and_names_a_mismatch(capsys: pytest.C
     result = json.loads(capsys.readouterr().out)
     assert result["step"] is None and result["episode_length"] == 500 and len(result["value_error"]) == 1
     for args, message in (
-        (("task=dmc/walker-walk",), "its _encoder.state.0.weight has shape (32, 24) where encoder.0.weight needs (256, 24)"),
+        (
+            ("task=dmc/walker-walk",),
+            "its _encoder.state.0.weight has shape (32, 24) where encoder.0.weight needs (256, 24)",
+        ),
         (("task=dmc/cartpole-swingup", *MODEL), "has shape (32, 24) where encoder.0.weight needs (32, 5)"),
         ((), "does not record its task: pass task="),
     ):

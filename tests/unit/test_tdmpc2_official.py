@@ -77,6 +77,12 @@ def as_official(tensors: dict[str, Tensor], state: dict[str, Any] | None = None)
     return {k: torch.stack(v) if k.startswith("_") and "Qs" in k else v[0] for k, v in grouped.items()}
 
 
+def with_detached(ours: dict[str, Tensor], table: dict[str, Any]) -> dict[str, Tensor]:
+    """``ours`` plus the second view of the live Q-heads that the official model keeps (and saves)."""
+    views = [n for n in table["names"] if n.startswith("_detach_Qs_params.")]
+    return {**ours, **{n: ours["_Qs.params." + n.removeprefix("_detach_Qs_params.")] for n in views}}
+
+
 def stats(t: Tensor) -> Tensor:
     """The recorder's statistics: sum, sum of |x|, L2 norm and the first 8 entries."""
     flat = t.detach().double().flatten()
@@ -106,6 +112,16 @@ def test_converter_loads_the_official_weights_into_every_tensor() -> None:
     )
     for key, value in ours.items():
         assert torch.equal(value, official[key].double()), key
+
+
+def test_the_older_numbered_layout_loads_as_the_official_conversion_reads_it(golden: dict[str, Any]) -> None:
+    """A checkpoint in the layout most published ones have (``_Qs.params.<n>``), written by the
+    official code of that time: each tensor lands where the official ``api_model_conversion``
+    puts it (its statistics recorded from that conversion)."""
+    agent = official_agent()
+    load_official_file(agent.model, DATA / "official_old_layout.pt")
+    ours = as_official(agent.model.state_dict())
+    assert_table(with_detached(ours, golden["old_layout"]), golden["old_layout"], "tensor")
 
 
 @pytest.mark.parametrize("clip", ["20.0", "0.5"])
@@ -138,12 +154,7 @@ def test_updates_match_the_official_code(golden: dict[str, Any], clip: str) -> N
             assert abs(info[key] - want) <= TOL * max(1.0, abs(want)), f"update {i} {key}: {info[key]!r} != {want!r}"
         assert_table(as_official(seen[i]), recorded["grads"][i], f"update {i} gradient of")
     state = agent.model.state_dict()
-    params = recorded["params"]
-    detached = [n for n in params["names"] if n.startswith("_detach_Qs_params.")]
-    ours = as_official(state)
-    # the official model keeps a second view of the live Q-heads; flatwm has one
-    ours.update({n: ours["_Qs.params." + n.removeprefix("_detach_Qs_params.")] for n in detached})
-    assert_table(ours, params, "weight")
+    assert_table(with_detached(as_official(state), recorded["params"]), recorded["params"], "weight")
 
 
 def test_mppi_plans_the_official_actions(golden: dict[str, Any]) -> None:

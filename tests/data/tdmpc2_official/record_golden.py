@@ -4,7 +4,7 @@ Run it with the official code on the path and its dependencies installed (torch,
 0.8.3, hydra-core, omegaconf), not with flatwm's:
 
     /work/venvs/tdmpc2-official/bin/python tests/data/tdmpc2_official/record_golden.py \
-        --official /work/official/tdmpc2
+        --official /work/official/tdmpc2 --official-old /work/official/tdmpc2-old
 
 The official code asks for CUDA in a few places (``cuda:0`` devices, ``torch.cuda.mem_get_info``,
 Adam's ``capturable=True``, an assert in train.py); on a CPU-only machine those need to be made
@@ -22,6 +22,11 @@ What it writes beside itself:
   at an active clip 0.5), the planned actions and warm-start means of three MPPI decisions, and
   the value estimates of given action sequences.
 - ``layouts.json``: the official state dict's key -> shape at model sizes 1 and 5 (full widths).
+- ``official_old_layout.pt``: a checkpoint of the same small model as the official code wrote it
+  before it moved to tensordict ensembles (``_Qs.params.<n>``, ``_target_Qs.params.<n>``; most
+  published checkpoints are in this layout), built at commit 603b67c^ (``--official-old``), with
+  ``golden.pt["old_layout"]`` the statistics of that state dict after the official
+  ``api_model_conversion`` has renamed it into today's layout.
 """
 
 from __future__ import annotations
@@ -127,11 +132,35 @@ def run_values(weights: Path, obs: torch.Tensor, grid: torch.Tensor, seed: int) 
         return agent._estimate_value(z, grid.double() / 64, None).squeeze(1)
 
 
+def record_old_layout(old: Path) -> dict[str, torch.Tensor]:
+    """A model built by the official code before its tensordict ensembles (``old``: a checkout of
+    603b67c^), saved as it saved its checkpoints, and that state dict renamed by today's official
+    ``api_model_conversion``: the statistics of each converted tensor."""
+    sys.path.insert(0, str(old / "tdmpc2"))
+    from common.world_model import WorldModel
+
+    torch.manual_seed(3)
+    model = WorldModel(official_cfg(1, TINY))
+    with torch.no_grad():
+        for p in model.parameters():  # live and target Q-heads each their own noise
+            p.add_(0.05 * torch.randn_like(p))
+    torch.save({"model": model.state_dict()}, HERE / "official_old_layout.pt")
+    saved = dict(model.state_dict())
+    for name in [m for m in sys.modules if m.split(".")[0] in ("common", "tdmpc2")]:
+        del sys.modules[name]  # today's official modules of the same names come next
+    sys.path.pop(0)
+    return saved
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--official", type=Path, required=True, help="a checkout of nicklashansen/tdmpc2")
+    parser.add_argument("--official-old", type=Path, required=True, help="a checkout of it at 603b67c^")
     args = parser.parse_args()
+    old_state = record_old_layout(args.official_old)
     sys.path.insert(0, str(args.official / "tdmpc2"))
+    from common.layers import api_model_conversion
+
     from tdmpc2 import TDMPC2
 
     layouts = {}
@@ -164,7 +193,11 @@ def main() -> None:
     plan_obs = torch.randn(3, OBS, generator=g)
     grid = torch.randint(-64, 65, (H, agent.cfg.num_samples, ACT), generator=g, dtype=torch.int8)
     as64 = [{k: v.double() for k, v in b.items()} for b in batches]
+    converted = api_model_conversion(agent.model.state_dict(), old_state)
     golden = {
+        "old_layout": table(
+            {k: stats(v) for k, v in converted.items() if torch.is_tensor(v) and v.is_floating_point()}
+        ),
         "batches": batches,
         "updates": {str(clip): run_updates(weights, as64, clip, seed=7) for clip in (20.0, 0.5)},
         "plan_obs": plan_obs,
