@@ -6,9 +6,17 @@ Run it with the official code on the path and its dependencies installed (torch,
     /work/venvs/tdmpc2-official/bin/python tests/data/tdmpc2_official/record_golden.py \
         --official /work/official/tdmpc2 --official-old /work/official/tdmpc2-old
 
-The official code asks for CUDA in a few places (``cuda:0`` devices, ``torch.cuda.mem_get_info``,
-Adam's ``capturable=True``, an assert in train.py); on a CPU-only machine those need to be made
-conditional on ``torch.cuda.is_available()`` in the local copy first. Nothing else is changed.
+(Recorded with torch 2.13.0 on CPU, tensordict 0.8.3, torchrl 0.8.1, hydra-core 1.3.2, numpy 1.26.)
+The local copy of the official code needs these edits first, none of which changes what it
+computes:
+- CUDA made optional: the ``cuda:0`` devices in tdmpc2.py, common/buffer.py and common/scale.py
+  become ``cuda:0`` only when ``torch.cuda.is_available()``, as do Adam's ``capturable=True``
+  (tdmpc2.py), ``torch.cuda.mem_get_info`` (common/buffer.py) and the CUDA asserts of train.py
+  and evaluate.py;
+- float64: ``_estimate_value`` in tdmpc2.py creates its ``termination`` zeros as float32, which
+  makes ``discount * (1 - termination)`` float32 (exact in a float32 run, a 1e-8 rounding of the
+  discount in a float64 one); create them with ``dtype=z.dtype``.
+The old checkout (603b67c^) is only imported for its world model and needs no edit.
 
 What it writes beside itself:
 - ``official_tiny.pt``: an official checkpoint, written by the official ``TDMPC2.save``, of a
