@@ -57,9 +57,13 @@ def golden() -> dict[str, Any]:
     return torch.load(DATA / "golden.pt", weights_only=True)
 
 
+def walker_agent(episodic: bool = False, **overrides: Any) -> TDMPC2Agent:
+    cfg = build(TDMPC2Config, {"task": "dmc/walker-walk", **overrides})
+    return TDMPC2Agent(cfg, OBS, ACT, EPISODE_LENGTH, episodic=episodic, device=torch.device("cpu"))
+
+
 def official_agent(**overrides: Any) -> TDMPC2Agent:
-    cfg = build(TDMPC2Config, {"task": "dmc/walker-walk", **TINY, **overrides})
-    agent = TDMPC2Agent(cfg, OBS, ACT, EPISODE_LENGTH, episodic=False, device=torch.device("cpu"))
+    agent = walker_agent(**TINY, **overrides)
     agent.model.double()
     agent.scale.value = agent.scale.value.double()
     load_official_file(agent.model, DATA / "official_tiny.pt")
@@ -194,8 +198,7 @@ def layout_state(size: str, obs: int = OBS) -> dict[str, Any]:
 @pytest.mark.parametrize("size", ["1", "5"])
 def test_full_size_official_layouts_load(size: str) -> None:
     state = layout_state(size)
-    cfg = build(TDMPC2Config, {"task": "dmc/walker-walk", "model_size": int(size)})
-    agent = TDMPC2Agent(cfg, OBS, ACT, EPISODE_LENGTH, episodic=False, device=torch.device("cpu"))
+    agent = walker_agent(model_size=int(size))
     load_official(agent.model, state, "layout")
     ours = as_official(agent.model.state_dict(), state)
     for key, value in ours.items():
@@ -203,14 +206,7 @@ def test_full_size_official_layouts_load(size: str) -> None:
 
 
 def test_a_mismatch_names_both_shapes() -> None:
-    agent = TDMPC2Agent(
-        build(TDMPC2Config, {"task": "dmc/walker-walk", "model_size": 1}),
-        OBS,
-        ACT,
-        EPISODE_LENGTH,
-        False,
-        torch.device("cpu"),
-    )
+    agent = walker_agent(model_size=1)
     with pytest.raises(
         ValueError,
         match=r"_encoder\.state\.1\.weight has shape \(512, 256\) where encoder\.1\.weight needs \(128, 256\)",
@@ -218,13 +214,6 @@ def test_a_mismatch_names_both_shapes() -> None:
         load_official(agent.model, layout_state("5"), "size5.pt")
     with pytest.raises(ValueError, match=r"shape \(256, 5\) where encoder\.0\.weight needs \(256, 24\).*obs_dim=5"):
         load_official(agent.model, layout_state("1", obs=5), "cartpole.pt")
-    episodic = TDMPC2Agent(
-        build(TDMPC2Config, {"task": "dmc/walker-walk", "model_size": 1}),
-        OBS,
-        ACT,
-        EPISODE_LENGTH,
-        True,
-        torch.device("cpu"),
-    )
+    episodic = walker_agent(episodic=True, model_size=1)
     with pytest.raises(ValueError, match="lacks a termination head: pass episodic=false"):
         load_official(episodic.model, layout_state("1"), "x.pt")
