@@ -39,7 +39,7 @@ TINY = {
     "sam.rho": 0.0,
 }
 TOL = 1e-10
-# logged by both; the official also logs termination_loss (0 here) and pi_scaled_entropy
+# logged by both (and termination_loss on episodic models); the official also logs pi_scaled_entropy
 INFO_KEYS = (
     "consistency_loss",
     "reward_loss",
@@ -62,18 +62,22 @@ def walker_agent(episodic: bool = False, **overrides: Any) -> TDMPC2Agent:
     return TDMPC2Agent(cfg, OBS, ACT, EPISODE_LENGTH, episodic=episodic, device=torch.device("cpu"))
 
 
-def official_agent(**overrides: Any) -> TDMPC2Agent:
-    agent = walker_agent(**TINY, **overrides)
+def official_state(variant: dict[str, Any]) -> dict[str, Any]:
+    return torch.load(DATA / variant["weights"], weights_only=True)
+
+
+def official_agent(variant: dict[str, Any], **overrides: Any) -> TDMPC2Agent:
+    """The recorded official model of ``variant`` in flatwm, in float64."""
+    agent = walker_agent(variant["episodic"], **TINY, **overrides)
     agent.model.double()
     agent.scale.value = agent.scale.value.double()
-    load_official_file(agent.model, DATA / "official_tiny.pt")
+    load_official_file(agent.model, DATA / variant["weights"])
     return agent
 
 
-def as_official(tensors: dict[str, Tensor], state: dict[str, Any] | None = None) -> dict[str, Tensor]:
-    """flatwm's tensors under the names of the official ``state`` (default: the recorded model's),
-    the Q-heads stacked again."""
-    _, source = from_official(state or torch.load(DATA / "official_tiny.pt", weights_only=True))
+def as_official(tensors: dict[str, Tensor], state: dict[str, Any]) -> dict[str, Tensor]:
+    """flatwm's tensors under the names of the official ``state``, the Q-heads stacked again."""
+    _, source = from_official(state)
     grouped: dict[str, list[Tensor]] = {}
     for key, official in source.items():
         if key in tensors:
@@ -102,9 +106,10 @@ def assert_table(ours: dict[str, Tensor], table: dict[str, Any], what: str) -> N
         assert err <= TOL * max(1.0, row.abs().max().item()), f"{what} {name}: off by {err:.3g}"
 
 
-def test_converter_loads_the_official_weights_into_every_tensor() -> None:
-    state = torch.load(DATA / "official_tiny.pt", weights_only=True)
-    agent = official_agent()
+@pytest.mark.parametrize("variant", ["plain", "episodic"])
+def test_converter_loads_the_official_weights_into_every_tensor(golden: dict[str, Any], variant: str) -> None:
+    state = official_state(golden[variant])
+    agent = official_agent(golden[variant])
     official = state["model"]
     ours = as_official(agent.model.state_dict(), state)
     assert sorted(ours) == sorted(
@@ -122,18 +127,19 @@ def test_the_older_numbered_layout_loads_as_the_official_conversion_reads_it(gol
     """A checkpoint in the layout most published ones have (``_Qs.params.<n>``), written by the
     official code of that time: each tensor lands where the official ``api_model_conversion``
     puts it (its statistics recorded from that conversion)."""
-    agent = official_agent()
+    agent = official_agent(golden["plain"])
     load_official_file(agent.model, DATA / "official_old_layout.pt")
-    ours = as_official(agent.model.state_dict())
+    ours = as_official(agent.model.state_dict(), official_state(golden["plain"]))
     assert_table(with_detached(ours, golden["old_layout"]), golden["old_layout"], "tensor")
 
 
-@pytest.mark.parametrize("clip", ["20.0", "0.5"])
-def test_updates_match_the_official_code(golden: dict[str, Any], clip: str) -> None:
+@pytest.mark.parametrize(("variant", "clip"), [("plain", "20.0"), ("plain", "0.5"), ("episodic", "20.0")])
+def test_updates_match_the_official_code(golden: dict[str, Any], variant: str, clip: str) -> None:
     """Three updates from the official weights: the logged losses and norms, the gradients each
     optimizer steps with and every weight afterwards. At clip 0.5 the clip is active, so a
     stale policy gradient in the world model's clip norm (issue 11, item 1) shows."""
-    agent = official_agent(grad_clip_norm=float(clip))
+    recorded, state = golden[variant], official_state(golden[variant])
+    agent = official_agent(recorded, grad_clip_norm=float(clip))
     names = {id(p): n for n, p in agent.model.named_parameters()}
     seen: list[dict[str, Tensor]] = []
 
@@ -148,41 +154,45 @@ def test_updates_match_the_official_code(golden: dict[str, Any], clip: str) -> N
 
     recording(agent.optim)
     recording(agent.pi_optim)
-    recorded = golden["updates"][clip]
+    updates = recorded["updates"][clip]
+    keys = (*INFO_KEYS, "termination_loss") if recorded["episodic"] else INFO_KEYS
     torch.manual_seed(7)
-    for i, batch in enumerate(golden["batches"]):
+    for i, batch in enumerate(recorded["batches"]):
         seen.append({})
         info = agent.update({k: v.double() for k, v in batch.items()})
-        for key in INFO_KEYS:
-            want = recorded["infos"][i][key]
+        for key in keys:
+            want = updates["infos"][i][key]
             assert abs(info[key] - want) <= TOL * max(1.0, abs(want)), f"update {i} {key}: {info[key]!r} != {want!r}"
-        assert_table(as_official(seen[i]), recorded["grads"][i], f"update {i} gradient of")
-    state = agent.model.state_dict()
-    assert_table(with_detached(as_official(state), recorded["params"]), recorded["params"], "weight")
+        assert_table(as_official(seen[i], state), updates["grads"][i], f"update {i} gradient of")
+    weights = as_official(agent.model.state_dict(), state)
+    assert_table(with_detached(weights, updates["params"]), updates["params"], "weight")
 
 
-def test_mppi_plans_the_official_actions(golden: dict[str, Any]) -> None:
+@pytest.mark.parametrize("variant", ["plain", "episodic"])
+def test_mppi_plans_the_official_actions(golden: dict[str, Any], variant: str) -> None:
     """Three decisions (two with exploration noise, one greedy), each warm-started from the last:
     the same seed draws the same samples, elites and final choice as the official planner."""
-    agent = official_agent()
-    recorded = golden["plans"]
+    agent = official_agent(golden[variant])
+    recorded = golden[variant]["plans"]
     torch.manual_seed(11)
     mean = None
     for t, eval_mode in enumerate(recorded["eval_mode"]):
-        z = agent.model.encode(golden["plan_obs"][t].double().unsqueeze(0))
+        z = agent.model.encode(golden[variant]["plan_obs"][t].double().unsqueeze(0))
         action, mean = plan(agent.model, z, mean, agent.mppi, agent.discount, eval_mode)
         assert (action - recorded["actions"][t]).abs().max() <= TOL, f"decision {t}"
         assert (mean - recorded["means"][t]).abs().max() <= TOL, f"decision {t}"
 
 
-def test_value_estimates_match_the_official_code(golden: dict[str, Any]) -> None:
-    agent = official_agent()
+@pytest.mark.parametrize("variant", ["plain", "episodic"])
+def test_value_estimates_match_the_official_code(golden: dict[str, Any], variant: str) -> None:
+    recorded = golden[variant]
+    agent = official_agent(recorded)
     with torch.no_grad():
-        z = agent.model.encode(golden["plan_obs"][0].double().unsqueeze(0)).expand(agent.cfg.num_samples, -1)
+        z = agent.model.encode(recorded["plan_obs"][0].double().unsqueeze(0)).expand(agent.cfg.num_samples, -1)
         torch.manual_seed(13)
-        values = estimate_value(agent.model, z, golden["value_grid"].double() / 64, agent.discount).squeeze(1)
-    assert (values - golden["values"]).abs().max() <= TOL
-    assert golden["values"].std() > 0.01  # the sequences are told apart
+        values = estimate_value(agent.model, z, recorded["value_grid"].double() / 64, agent.discount).squeeze(1)
+    assert (values - recorded["values"]).abs().max() <= TOL
+    assert recorded["values"].std() > 0.01  # the sequences are told apart
 
 
 def layout_state(size: str, obs: int = OBS) -> dict[str, Any]:

@@ -24,10 +24,12 @@ What it writes beside itself:
   and num_q=3, so that the file stays ~170 KB; walker-walk's dims: 24 observations, 6 actions;
   dropout 0, so every draw is one that flatwm replays) whose weights are perturbed away from the
   initialisation (zero output layers would leave most gradients zero).
-- ``golden.pt``: the fixed batches and, computed by the official code in float64 from those
-  weights: per update the logged losses and norms, per tensor statistics of the gradients that
+- ``official_tiny_episodic.pt``: the same with a termination head (``episodic=true``), and
+  batches with terminations.
+- ``golden.pt``: per model (``plain``, ``episodic``) the fixed batches and, computed by the
+  official code in float64 from those weights: per update the logged losses and norms, per tensor statistics of the gradients that
   reach each optimizer and of every weight after the last update (at the default clip 20 and
-  at an active clip 0.5), the planned actions and warm-start means of three MPPI decisions, and
+  at an active clip 0.5 for the plain model), the planned actions and warm-start means of three MPPI decisions, and
   the value estimates of given action sequences.
 - ``layouts.json``: the official state dict's key -> shape at model sizes 1 and 5 (full widths).
 - ``official_old_layout.pt``: a checkpoint of the same small model as the official code wrote it
@@ -92,8 +94,10 @@ def float64_agent(weights: Path, overrides: dict[str, Any]) -> Any:
     return agent
 
 
-def run_updates(weights: Path, batches: list[dict[str, torch.Tensor]], clip: float, seed: int) -> dict[str, Any]:
-    agent = float64_agent(weights, {"grad_clip_norm": clip})
+def run_updates(
+    weights: Path, extra: dict[str, Any], batches: list[dict[str, torch.Tensor]], clip: float, seed: int
+) -> dict[str, Any]:
+    agent = float64_agent(weights, {**extra, "grad_clip_norm": clip})
     names = {id(p): n for n, p in agent.model.named_parameters()}
     grads: list[dict[str, torch.Tensor]] = []
 
@@ -122,8 +126,8 @@ def run_updates(weights: Path, batches: list[dict[str, torch.Tensor]], clip: flo
     return {"infos": infos, "grads": [table(g) for g in grads], "params": table(params)}
 
 
-def run_plans(weights: Path, obs: torch.Tensor, seed: int) -> dict[str, Any]:
-    agent = float64_agent(weights, {})
+def run_plans(weights: Path, extra: dict[str, Any], obs: torch.Tensor, seed: int) -> dict[str, Any]:
+    agent = float64_agent(weights, extra)
     torch.manual_seed(seed)
     actions, means = [], []
     for t, eval_mode in enumerate((False, False, True)):
@@ -132,12 +136,55 @@ def run_plans(weights: Path, obs: torch.Tensor, seed: int) -> dict[str, Any]:
     return {"eval_mode": [False, False, True], "actions": torch.stack(actions), "means": torch.stack(means)}
 
 
-def run_values(weights: Path, obs: torch.Tensor, grid: torch.Tensor, seed: int) -> torch.Tensor:
-    agent = float64_agent(weights, {})
+def run_values(weights: Path, extra: dict[str, Any], obs: torch.Tensor, grid: torch.Tensor, seed: int) -> torch.Tensor:
+    agent = float64_agent(weights, extra)
     with torch.no_grad():
         z = agent.model.encode(obs.unsqueeze(0), None).expand(agent.cfg.num_samples, -1)
         torch.manual_seed(seed)
         return agent._estimate_value(z, grid.double() / 64, None).squeeze(1)
+
+
+def record_variant(name: str, extra: dict[str, Any], clips: tuple[float, ...], seed: int) -> dict[str, Any]:
+    """Save a perturbed small model as ``name`` with the official ``save``; then the golden values
+    of updates at each clip in ``clips``, of planning and of value estimates from it."""
+    from tdmpc2 import TDMPC2
+
+    torch.set_default_dtype(torch.float32)  # the checkpoint as published ones are: float32
+    torch.manual_seed(seed)
+    agent = TDMPC2(official_cfg(1, {**TINY, **extra}))
+    with torch.no_grad():  # off the initialisation, live and target Q-heads apart
+        for p in agent.model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+        agent.model._target_Qs_params.data.copy_(agent.model._Qs.params.data)
+        for p in agent.model._target_Qs_params.values(True, True):
+            p.add_(0.02 * torch.randn_like(p))
+    weights = HERE / name
+    agent.save(str(weights))
+
+    g = torch.Generator().manual_seed(seed + 1)
+    episodic = bool(extra.get("episodic"))
+    batches = [
+        {
+            "obs": torch.randn(H + 1, B, OBS, generator=g),
+            "action": torch.rand(H, B, ACT, generator=g) * 2 - 1,
+            "reward": torch.rand(H, B, 1, generator=g) * 4 - 2,
+            "terminated": (torch.rand(H, B, 1, generator=g) < 0.2).float() if episodic else torch.zeros(H, B, 1),
+        }
+        for _ in range(UPDATES)
+    ]
+    plan_obs = torch.randn(3, OBS, generator=g)
+    grid = torch.randint(-64, 65, (H, agent.cfg.num_samples, ACT), generator=g, dtype=torch.int8)
+    as64 = [{k: v.double() for k, v in b.items()} for b in batches]
+    return {
+        "weights": name,
+        "episodic": episodic,
+        "batches": batches,
+        "updates": {str(clip): run_updates(weights, extra, as64, clip, seed=7) for clip in clips},
+        "plan_obs": plan_obs,
+        "plans": run_plans(weights, extra, plan_obs.double(), seed=11),
+        "value_grid": grid,
+        "values": run_values(weights, extra, plan_obs[0].double(), grid, seed=13),
+    }
 
 
 def record_old_layout(old: Path) -> dict[str, torch.Tensor]:
@@ -177,41 +224,13 @@ def main() -> None:
         layouts[str(size)] = {k: list(v.shape) for k, v in model.state_dict().items() if isinstance(v, torch.Tensor)}
     (HERE / "layouts.json").write_text(json.dumps(layouts, indent=0, sort_keys=True) + "\n")
 
-    torch.manual_seed(0)
-    agent = TDMPC2(official_cfg(1, TINY))
-    with torch.no_grad():  # off the initialisation, live and target Q-heads apart
-        for p in agent.model.parameters():
-            p.add_(0.05 * torch.randn_like(p))
-        agent.model._target_Qs_params.data.copy_(agent.model._Qs.params.data)
-        for p in agent.model._target_Qs_params.values(True, True):
-            p.add_(0.02 * torch.randn_like(p))
-    weights = HERE / "official_tiny.pt"
-    agent.save(str(weights))
-
-    g = torch.Generator().manual_seed(1)
-    batches = [
-        {
-            "obs": torch.randn(H + 1, B, OBS, generator=g),
-            "action": torch.rand(H, B, ACT, generator=g) * 2 - 1,
-            "reward": torch.rand(H, B, 1, generator=g) * 4 - 2,
-            "terminated": torch.zeros(H, B, 1),
-        }
-        for _ in range(UPDATES)
-    ]
-    plan_obs = torch.randn(3, OBS, generator=g)
-    grid = torch.randint(-64, 65, (H, agent.cfg.num_samples, ACT), generator=g, dtype=torch.int8)
-    as64 = [{k: v.double() for k, v in b.items()} for b in batches]
-    converted = api_model_conversion(agent.model.state_dict(), old_state)
+    converted = api_model_conversion(TDMPC2(official_cfg(1, TINY)).model.state_dict(), old_state)
     golden = {
         "old_layout": table(
             {k: stats(v) for k, v in converted.items() if torch.is_tensor(v) and v.is_floating_point()}
         ),
-        "batches": batches,
-        "updates": {str(clip): run_updates(weights, as64, clip, seed=7) for clip in (20.0, 0.5)},
-        "plan_obs": plan_obs,
-        "plans": run_plans(weights, plan_obs.double(), seed=11),
-        "value_grid": grid,
-        "values": run_values(weights, plan_obs[0].double(), grid, seed=13),
+        "plain": record_variant("official_tiny.pt", {}, (20.0, 0.5), seed=0),
+        "episodic": record_variant("official_tiny_episodic.pt", {"episodic": True}, (20.0,), seed=1),
     }
     torch.save(golden, HERE / "golden.pt")
     print({p.name: p.stat().st_size for p in sorted(HERE.iterdir()) if p.suffix in (".pt", ".json")})
