@@ -1,14 +1,15 @@
 """flatwm's TD-MPC2 against golden values recorded from the official code itself.
 
 ``tests/data/tdmpc2_official/record_golden.py`` ran the official TD-MPC2 (commit e9f5932) in
-float64 on a small model it saved with its own ``TDMPC2.save``; here those weights go through
+float64 on small models it saved with its own ``TDMPC2.save``; here those weights go through
 flatwm's converter and flatwm's update, planner and value estimate must give the official
 numbers. Both sides draw in the same order from the same seeded CPU generator (dropout is off
-in the recorded model, the one draw that is made differently: a vmapped ensemble against a loop
-over heads), so the computations are the same ones in a different order of floating-point
-operations: they agree to ~1e-13 after three Adam steps, and 1e-10 leaves room for BLAS
-differences between machines while catching any change of the algorithm (item 1's stale policy
-gradient moves the clipped update by ~1e-3).
+in the recorded models, the one draw that is made differently: a vmapped ensemble against a loop
+over heads), so the computations are the same ones, up to the order of floating-point
+operations: every gradient and weight agrees to 5e-16 (relative) after three Adam steps here.
+The tolerance, 1e-10 relative, leaves room for other BLAS builds while catching any change of
+the algorithm (issue 11's item 1, the stale policy gradient in the world model's clip norm,
+moves the logged grad_norm of the second update by 5e-3).
 """
 
 from __future__ import annotations
