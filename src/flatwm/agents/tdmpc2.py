@@ -94,6 +94,9 @@ class TDMPC2Config(RunConfig):
     simnorm_dim: int = option(8, "SimNorm group size")
     episodic: str = option("auto", "termination head: true, false, or auto (from the environment)")
     compile: bool = option(False, "torch.compile each network (worth it on GPUs; off by default on CPU)")
+    init: str = option(
+        "", "start from an official TD-MPC2 checkpoint (.pt): its world model and policy, fresh optimizers"
+    )
     # SAM
     sam: SAMConfig = option(SAMConfig(rho=-1.0), "SAM on one part of training (sam.rho=-1: the paper's radius)")
 
@@ -411,6 +414,8 @@ class TDMPC2Agent:
         total.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.pi_head.parameters(), cfg.grad_clip_norm)
         self.pi_optim.step()
+        # as official: else the next update's world-model clip norm (over all parameters) counts it
+        self.pi_optim.zero_grad(set_to_none=True)
         return {
             "pi_loss": float(loss.detach()),
             "pi_grad_norm": float(grad_norm),
