@@ -242,6 +242,16 @@ def bench_tdmpc2(
             profiles[name] = profile_case(fn, dev, peak)
             profiles[name]["over_floor"] = timed[name]["median_s"] / max(profiles[name]["flop_floor_s"], 1e-12)
         profiles["matmul_peak_gflops"] = peak
+        for mode in ("term", "full"):  # SAM's extra time: its labelled parts, and the rest (mostly its backward)
+            extra = timed[f"update_{mode}"]["median_s"] - off
+            labelled = profiles[f"update_{mode}"]["sam_parts_s"]
+            profiles[f"sam_{mode}_extra"] = {
+                "extra_s": extra,
+                **labelled,
+                "rest_s": extra - sum(labelled.values()),
+                "matmul_gflop_ratio": profiles[f"update_{mode}"]["matmul_gflop"]
+                / profiles["update_off"]["matmul_gflop"],
+            }
     return {
         "benchmark": "tdmpc2",
         "profiles": profiles,

@@ -17,6 +17,7 @@ import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
+import torch
 from torch import Tensor
 
 from flatwm.config import ConfigError, choose, option
@@ -89,8 +90,10 @@ def sam_loss(
     if reevaluate_all is None:
         raise ValueError("sam.mode='full' needs reevaluate_all, which recomputes every loss term")
     sharpened = weighted_sum({k: losses[k] for k in target_terms}, weight)
-    e = term_perturbation(sharpened, params, cfg.rho, adaptive=cfg.adaptive, eta=cfg.eta)
-    again = dict(reevaluate_all(perturbed(params, e)))
+    with torch.profiler.record_function("sam/ascent_gradient"):
+        e = term_perturbation(sharpened, params, cfg.rho, adaptive=cfg.adaptive, eta=cfg.eta)
+    with torch.profiler.record_function("sam/reevaluate"):
+        again = dict(reevaluate_all(perturbed(params, e)))
     if set(again) != set(losses):
         raise KeyError(f"reevaluate_all returned terms {sorted(again)}, expected {sorted(losses)}")
     stats = perturbation_stats(e, {k: losses[k] for k in target_terms}, {k: again[k] for k in target_terms}, weight)
