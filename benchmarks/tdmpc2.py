@@ -1,7 +1,12 @@
-"""TD-MPC2 update and act() timings on dog-run and cartpole-swingup shapes (model size 5, batch 256),
-SAM off / term / full, eager and (dog-run) with compile=true, written to ``benchmarks/results/tdmpc2.json``.
+"""TD-MPC2 update and act() timings, SAM off / term / full, and where the time goes, written to
+``benchmarks/results/tdmpc2.json``: model size 1 on one thread and model size 5 on two, each on
+cartpole-swingup and dog-run shapes (batch 256).
 
-    python benchmarks/tdmpc2.py [--repeats 20] [--threads 2]
+    python benchmarks/tdmpc2.py [--repeats 20]
+
+Per case the profiler's shares (matrix products, elementwise, other ops, outside ops), the ratio of
+the median time to the matrix-product FLOP floor at this machine's measured matmul rate, peak
+tensor memory, and SAM's extra time split into its ascent gradient, re-evaluation and the rest.
 """
 
 from __future__ import annotations
@@ -13,31 +18,37 @@ from pathlib import Path
 from flatwm.bench import bench_tdmpc2
 
 RESULTS = Path(__file__).parent / "results" / "tdmpc2.json"
+CASES = [
+    (task, size, threads) for size, threads in ((1, 1), (5, 2)) for task in ("dmc/cartpole-swingup", "dmc/dog-run")
+]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=20, help="timed rounds after 3 warm-ups")
-    parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
     parser.add_argument("--out", type=Path, default=RESULTS, help="where to write the JSON results")
     args = parser.parse_args()
-    runs = {"dmc/dog-run": ("dmc/dog-run", False), "dmc/cartpole-swingup": ("dmc/cartpole-swingup", False)}
-    runs["dmc/dog-run compile=true"] = ("dmc/dog-run", True)
-    results = {
-        name: bench_tdmpc2(
-            task=task, model_size=5, batch_size=256, repeats=args.repeats, threads=args.threads, compile=c
+    results = {}
+    for task, size, threads in CASES:
+        name = f"{task} size={size} threads={threads}"
+        r = results[name] = bench_tdmpc2(
+            task=task, model_size=size, batch_size=256, repeats=args.repeats, threads=threads
         )
-        for name, (task, c) in runs.items()
-    }
+        t, p = r["timings"], r["profiles"]
+        print(
+            f"{name}: update off {t['update_off']['median_s']:.3f} s, term {t['update_term']['median_s']:.3f} s "
+            f"({r['term_over_off']:.2f}x; FLOP ratio {p['sam_term_extra']['matmul_gflop_ratio']:.3f}), "
+            f"full {t['update_full']['median_s']:.3f} s ({r['full_over_off']:.2f}x); act {t['act']['median_s']:.3f} s"
+        )
+        for case in ("update_off", "act"):
+            s = p[case]["shares"]
+            print(
+                f"  {case}: matmul {s['matmul']:.0%}, elementwise {s['elementwise']:.0%}, other ops {s['other_ops']:.0%}, "
+                f"outside ops {s['outside_ops']:.0%}; {p[case]['over_floor']:.1f}x the FLOP floor; "
+                f"peak {p[case]['peak_mib']:.0f} MiB"
+            )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2) + "\n")
-    for task, r in results.items():
-        t = r["timings"]
-        print(
-            f"{task}: update off {t['update_off']['median_s']:.3f} s, term {t['update_term']['median_s']:.3f} s "
-            f"({r['term_over_off']:.2f}x), full {t['update_full']['median_s']:.3f} s ({r['full_over_off']:.2f}x); "
-            f"act {t['act']['median_s']:.3f} s"
-        )
 
 
 if __name__ == "__main__":
