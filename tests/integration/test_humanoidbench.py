@@ -17,7 +17,7 @@ import mujoco  # noqa: E402
 from flatwm.envs import make, task_names  # noqa: E402
 from flatwm.envs.humanoidbench import tasks  # noqa: E402
 
-DIMS = {"h1hand": (147, 59), "h1": (51, 19)}  # (qpos + qvel, actuators)
+DIMS = {"h1hand": (151, 61), "h1": (51, 19)}  # (qpos + qvel, actuators): HumanoidBench's
 
 
 @pytest.mark.parametrize("name", task_names("humanoidbench"))
@@ -97,9 +97,10 @@ def test_the_left_hand_mirrors_the_right() -> None:
 
 
 def test_hands_are_mounted_where_humanoidbench_mounts_them() -> None:
-    """HumanoidBench: a frame at (0.169, 0, -0.02912) on the elbow link turned by (0, 1, 0, 1)/sqrt(2),
-    the wrist 0.15301 along its z and 0.01 along its x, turned 90 degrees about z: the wrist sits at
-    (0.32201, 0, -0.01912), fingers along the forearm, thumbs outwards, and nothing touches the arm."""
+    """HumanoidBench: a body at (0.169, 0, -0.02912) on the elbow link turned by (0, 1, 0, 1)/sqrt(2),
+    yawing about its z (the forearm), the wrist 0.15301 along its z and 0.01 along its x, turned 90
+    degrees about z: at yaw 0 the wrist sits at (0.32201, 0, -0.01912) on the elbow link, fingers
+    along the forearm, thumbs outwards, and nothing touches the arm."""
     env = make("humanoidbench/h1hand-stand", 0)
     m, d = env.model, env.data
 
@@ -111,13 +112,20 @@ def test_hands_are_mounted_where_humanoidbench_mounts_them() -> None:
         mujoco.mju_rotVecQuat(out, np.asarray(v, float), quat)
         return out
 
-    for side, outwards in (("rh", -1.0), ("lh", 1.0)):
-        wrist = body(f"{side}_robot0:wrist")
-        assert np.allclose(m.body_pos[wrist], [0.32201, 0.0, -0.01912])
-        assert np.allclose(rotate(m.body_quat[wrist], [0, 0, 1]), [1, 0, 0], atol=1e-9)  # fingers forward
-        assert np.allclose(rotate(m.body_quat[wrist], [1, 0, 0]), [0, outwards, 0], atol=1e-9)  # thumb out
     env.reset()
+    d.qpos[:] = env.qpos0  # wrist yaw at 0
     mujoco.mj_forward(m, d)
+    for side, outwards in (("rh", -1.0), ("lh", 1.0)):
+        wrist, elbow = body(f"{side}_robot0:wrist"), body(f"{'right' if side == 'rh' else 'left'}_elbow_link")
+        assert m.body_parentid[m.body_parentid[wrist]] == elbow  # via the wrist-yaw body
+        inverse = np.zeros(4)
+        mujoco.mju_negQuat(inverse, d.xquat[elbow])
+        local, quat = np.zeros(3), np.zeros(4)
+        mujoco.mju_rotVecQuat(local, d.xpos[wrist] - d.xpos[elbow], inverse)
+        mujoco.mju_mulQuat(quat, inverse, d.xquat[wrist])
+        assert np.allclose(local, [0.32201, 0.0, -0.01912])
+        assert np.allclose(rotate(quat, [0, 0, 1]), [1, 0, 0], atol=1e-9)  # fingers forward
+        assert np.allclose(rotate(quat, [1, 0, 0]), [0, outwards, 0], atol=1e-9)  # thumb out
     hands = {i for i in range(m.nbody) if mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, i)[:3] in ("rh_", "lh_")}
     touching = [c for c in d.contact[: d.ncon] if {m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]} & hands]
     assert not touching  # at the keyframe only the feet touch anything
@@ -208,7 +216,7 @@ def test_crawl_never_terminates_and_obstacles_discount_on_contact() -> None:
 
 def test_describe_names_dims_actuators_and_terms() -> None:
     d = make("humanoidbench/h1hand-stair", 0).describe()
-    assert (d["obs_dim"], d["action_dim"], d["nq"], d["nv"]) == (147, 59, 74, 73)
+    assert (d["obs_dim"], d["action_dim"], d["nq"], d["nv"]) == (151, 61, 76, 75)
     assert d["actuators"][0] == "left_hip_yaw" and sum(a.startswith("lh_") for a in d["actuators"]) == 20
     assert d["reward_terms"] == ("small_control", "standing", "upright", "move") and d["success_bar"] == 700.0
 
@@ -251,3 +259,60 @@ def test_render_a_frame_offscreen(tmp_path) -> None:  # noqa: ANN001
     assert out.stat().st_size > 0
     assert main(["render", "task=gym/Pendulum-v1", f"out={tmp_path / 'none.png'}"]) == 2  # no renderer there
     assert not (tmp_path / "none.png").exists()
+
+
+def test_the_robot_takes_humanoidbench_values() -> None:
+    """HumanoidBench's hip pitch range, ankle link, wrist-yaw joints and servos, grey sky, and
+    hands that collide with each other (not with themselves) and with the body."""
+    m = make("humanoidbench/h1hand-stand", 0).model
+
+    def jid(name: str) -> int:
+        return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)
+
+    def aid(name: str) -> int:
+        return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
+
+    for side in ("left", "right"):
+        hip = f"{side}_hip_pitch"
+        assert np.allclose(m.jnt_range[jid(hip)], [-3.14, 2.53]) and np.allclose(
+            m.actuator_ctrlrange[aid(hip)], [-3.14, 2.53]
+        )
+        assert m.body(f"{side}_ankle_link").mass[0] == pytest.approx(0.552448)
+        yaw = f"{side}_wrist_yaw"
+        assert np.allclose(m.jnt_range[jid(yaw)], [-0.15, 1.57]) and np.allclose(
+            m.actuator_ctrlrange[aid(yaw)], [-0.15, 1.57]
+        )
+        assert m.actuator_gainprm[aid(yaw), 0] == 100.0 and np.allclose(m.actuator_forcerange[aid(yaw)], [-18, 18])
+    skies = np.flatnonzero(m.tex_type == mujoco.mjtTexture.mjTEXTURE_SKYBOX)
+    assert len(skies) == 1  # the hands' green sky is gone
+    sky = m.tex_data[m.tex_adr[skies[0]] : m.tex_adr[skies[0]] + 3 * m.tex_width[skies[0]] * m.tex_height[skies[0]]]
+    assert np.allclose(sky.reshape(-1, 3).mean(0), 0.9 * 255, atol=2)  # grey: R = G = B
+
+    def collide(a: int, b: int) -> bool:
+        return bool(m.geom_contype[a] & m.geom_conaffinity[b] or m.geom_contype[b] & m.geom_conaffinity[a])
+
+    def solid(prefix: str) -> list[int]:
+        return [
+            g
+            for g in range(m.ngeom)
+            if m.geom_contype[g] and mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[g]).startswith(prefix)
+        ]
+
+    left, right, torso = solid("lh_"), solid("rh_"), solid("torso_link")
+    assert left and right and torso
+    assert all(collide(a, b) for a in left for b in right + torso)
+    assert not any(collide(a, b) for a in left for b in left)
+
+
+def test_scenes_take_humanoidbench_values() -> None:
+    """sit_hard's chair weighs what its wooden parts weigh (its collision blocks carry no mass);
+    the pole course has HumanoidBench's side and back barriers, which cost nothing to touch."""
+    assert make("humanoidbench/h1-sit_hard", 0).model.body("chair").mass[0] == pytest.approx(15.748)
+    env = make("humanoidbench/h1-pole", 0)
+    m = env.model
+    for name, pos in (("side_left", (20, -3.15, 1)), ("side_right", (20, 3.15, 1)), ("side_behind", (-0.6, 0, 1))):
+        assert np.allclose(m.geom(name).pos, pos)
+    env.reset()
+    env.data.qpos[:2] = (-0.6, 0.0)  # the torso inside the back barrier
+    mujoco.mj_forward(m, env.data)
+    assert tasks.touching(env.data, "side_behind") and env.task.reward(env.data)[1]["pole_discount"] == 1.0

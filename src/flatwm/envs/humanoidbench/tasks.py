@@ -3,7 +3,8 @@ task definitions of carlosferrazza/humanoid-bench (``envs/basic_locomotion_envs.
 
 Shared terms (``tol`` is dm_control's ``rewards.tolerance``):
 small_control = (4 + mean tol(actuator force, margin 10, quadratic)) / 5;
-standing = tol(head z, (1.65, inf), margin 0.4125); upright = tol(torso zz, (0.9, inf), linear,
+standing = tol(head z, (1.65, inf), margin 0.4125) (on the balance board the bound is 0.37 m higher,
+the margin the same); upright = tol(torso zz, (0.9, inf), linear,
 margin 1.9); move(v) = (5 tol(com vx, (v, inf), linear, margin v) + 1) / 6;
 dont_move = mean tol(com vxy, margin 2).
 """
@@ -20,6 +21,7 @@ from dm_control.utils.rewards import tolerance
 
 STAND_HEIGHT = 1.65
 WALK_SPEED, RUN_SPEED = 1.0, 5.0
+POLE_SPEED = 0.5  # HumanoidBench's pole task moves at half the walking speed
 
 Terms = dict[str, float]
 
@@ -29,7 +31,7 @@ def small_control(data: Any) -> float:
 
 
 def standing(data: Any, height: float = STAND_HEIGHT) -> float:
-    return float(tolerance(data.site("head").xpos[2], bounds=(height, float("inf")), margin=height / 4))
+    return float(tolerance(data.site("head").xpos[2], bounds=(height, float("inf")), margin=STAND_HEIGHT / 4))
 
 
 def upright(data: Any, low: float = 0.9) -> float:
@@ -118,7 +120,7 @@ def hurdle_reward(data: Any) -> tuple[float, Terms]:
 
 def pole_reward(data: Any) -> tuple[float, Terms]:
     terms = {"small_control": small_control(data), "standing": standing(data), "upright": upright(data)}
-    terms["move"] = move(data, WALK_SPEED)
+    terms["move"] = move(data, POLE_SPEED)
     terms["pole_discount"] = 0.1 if touching(data, "pole") else 1.0
     stand = terms["small_control"] * terms["standing"] * terms["upright"]
     return (0.5 * stand + 0.5 * terms["move"]) * terms["pole_discount"], terms
@@ -147,15 +149,16 @@ def tunnel(spec: mujoco.MjSpec) -> None:
 
 def stairs(spec: mujoco.MjSpec) -> None:
     """Four flights up and down of five 0.18 m steps, 0.6 m deep, centred at x = 3.2, 9.2, 15.2
-    and 21.2 m, between side walls."""
+    and 21.2 m, between side walls (y = +-5.05) and with a back wall at x = -2.1."""
     floor(spec)
     body = spec.worldbody.add_body(name="stairs", pos=[0.2, 0, 0])
     for i, x in enumerate((3.0, 9.0, 15.0, 21.0)):
         for k, half in enumerate((2.7, 2.1, 1.5, 0.9, 0.3)):
             _box(body, f"stair_{i}_{k}", [x, 0, 0.09 + 0.18 * k], [half, 5.0, 0.09])
-    _box(body, "stairs_left_wall", [13.5, -5.05, 2], [15.5, 0.1, 2])
-    _box(body, "stairs_right_wall", [13.5, 5.05, 2], [15.5, 0.1, 2])
-    _box(body, "stairs_back_wall", [-2.1, 0, 2], [0.1, 7.25, 2])
+    # the walls stand where HumanoidBench puts them, not shifted with the flights
+    _box(spec.worldbody, "stairs_left_wall", [13.5, -5.05, 2], [15.5, 0.1, 2])
+    _box(spec.worldbody, "stairs_right_wall", [13.5, 5.05, 2], [15.5, 0.1, 2])
+    _box(spec.worldbody, "stairs_back_wall", [-2.1, 0, 2], [0.1, 7.25, 2])
 
 
 def hurdles(spec: mujoco.MjSpec) -> None:
@@ -170,8 +173,12 @@ def hurdles(spec: mujoco.MjSpec) -> None:
 
 
 def poles(spec: mujoco.MjSpec) -> None:
-    """41 rows of 2 m poles (radius 0.05) from x = 1 to 41 m: four in odd rows, three in even rows."""
+    """41 rows of 2 m poles (radius 0.05) from x = 1 to 41 m: four in odd rows, three in even
+    rows, between barriers at y = +-3.15 and behind x = -0.6 (touching those costs nothing)."""
     floor(spec)
+    _box(spec.worldbody, "side_left", [20.0, -3.15, 1], [20.75, 0.15, 1])
+    _box(spec.worldbody, "side_right", [20.0, 3.15, 1], [20.75, 0.15, 1])
+    _box(spec.worldbody, "side_behind", [-0.6, 0, 1], [0.15, 3, 1])
     for row in range(1, 42):
         ys = (2.25, 0.75, -0.75, -2.25) if row % 2 else (1.5, 0.0, -1.5)
         for c, y in enumerate(ys):
@@ -269,19 +276,30 @@ def sit_reward(data: Any) -> tuple[float, Terms]:
 
 def chair_scene(free: bool) -> Callable[[mujoco.MjSpec], None]:
     def scene(spec: mujoco.MjSpec) -> None:
-        """HumanoidBench's chair behind the robot: a 0.42 m seat block 0.475 m high and a heavy backrest (fixed, or free)."""
+        """HumanoidBench's chair behind the robot (fixed, or free): its 15.7 kg are those of its
+        wooden parts (legs, seat, backrest), which touch nothing; it collides through a 0.42 m
+        block 0.475 m high and a backrest slab, which carry no mass."""
         floor(spec)
         chair = spec.worldbody.add_body(name="chair", pos=[-0.25, 0, 0])
         if free:
             chair.add_freejoint()
-        seat = chair.add_geom(
-            name="chair_seat", type=mujoco.mjtGeom.mjGEOM_BOX, pos=[0, 0, 0.2375], size=[0.21, 0.21, 0.2375]
-        )
-        seat.density = 1250
-        back = chair.add_geom(
-            name="chair_back", type=mujoco.mjtGeom.mjGEOM_BOX, pos=[-0.23, 0, 0.65], size=[0.02, 0.21, 0.2]
-        )
-        back.density = 13900
+        wood = [
+            *(([x, y, 0.225], [0.02, 0.02, 0.225]) for x in (0.19, -0.19) for y in (0.19, -0.19)),  # legs
+            ([0, 0, 0.45], [0.21, 0.21, 0.025]),  # seat
+            *(([-0.23, y, 0.6375], [0.02, 0.02, 0.2125]) for y in (0.19, -0.19)),  # backrest posts
+            ([-0.23, 0, 0.77], [0.02, 0.21, 0.08]),  # backrest
+        ]
+        for i, (pos, size) in enumerate(wood):
+            part = chair.add_geom(
+                name=f"chair_wood_{i}", type=mujoco.mjtGeom.mjGEOM_BOX, pos=pos, size=size, rgba=[0.7, 0.55, 0.4, 1]
+            )
+            part.contype, part.conaffinity, part.density = 0, 0, 1000.0
+        for name, pos, size in (
+            ("chair_seat", [0, 0, 0.2375], [0.21, 0.21, 0.2375]),
+            ("chair_back", [-0.23, 0, 0.65], [0.02, 0.21, 0.2]),
+        ):
+            block = chair.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, pos=pos, size=size, group=3)
+            block.mass, block.density = 0.0, 0.0
 
     return scene
 
