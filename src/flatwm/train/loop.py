@@ -17,6 +17,7 @@ import platform
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -123,10 +124,15 @@ def _entry(obs: Tensor, action: Tensor, reward: float, terminated: float) -> dic
 
 
 def evaluate(
-    agent: Agent, env: Env, episodes: int, discount: float, video: Path | None = None
+    agent: Agent,
+    env: Env,
+    episodes: int,
+    discount: float,
+    video: Path | None = None,
+    tick: Callable[[], Any] | None = None,
 ) -> tuple[dict[str, float], list[dict[str, float]]]:
     """Greedy episodes; also each episode's V-hat(s0) against its discounted return. With ``video``,
-    the first episode is rendered and written there as an MP4."""
+    the first episode is rendered and written there as an MP4; ``tick`` is called after each decision."""
     returns, successes, lengths, values = [], [], [], []
     for i in range(episodes):
         obs, done, ret, mc, scale, t = env.reset(), False, 0.0, 0.0, 1.0, 0
@@ -135,6 +141,8 @@ def evaluate(
         info: dict[str, float] = {}
         while not done:
             obs, reward, done, info = env.step(agent.act(obs, t0=t == 0, eval_mode=True))
+            if tick is not None:
+                tick()
             if frames is not None:
                 frames.append(env.render())  # type: ignore[attr-defined]
             ret += reward
@@ -164,7 +172,14 @@ def evaluate_and_log(trainer: Any, bar: Any) -> None:
     ``eval.csv`` and each episode's values to ``value_error.csv``, and write the video if asked."""
     cfg, step = trainer.cfg, trainer.state.step
     video = trainer.run_dir / "videos" / f"step_{step}.mp4" if cfg.save_video else None
-    summary, values = evaluate(trainer.agent, trainer.env, cfg.eval_episodes, trainer.agent.discount, video)
+    from tqdm import tqdm
+
+    # planning makes evaluation the slowest part of a short run: it gets a bar (decisions) of its own
+    total = cfg.eval_episodes * trainer.env.max_episode_steps
+    with tqdm(total=total, desc="evaluating", unit="act", disable=bar.disable, leave=False, dynamic_ncols=True) as ev:
+        summary, values = evaluate(
+            trainer.agent, trainer.env, cfg.eval_episodes, trainer.agent.discount, video, lambda: ev.update(1)
+        )
     trainer.logger.log("eval", {**trainer._common(), **summary, "seed": cfg.seed})
     for row in values:
         trainer.logger.log("value_error", {"step": step, **row})
