@@ -165,14 +165,18 @@ def cmd_bench(overrides: Sequence[str]) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from flatwm.experiments import expand, load_spec
-    from flatwm.experiments.local import default_workers, progress_table, run_local, run_state
+    from flatwm.experiments.local import default_workers, examine, progress_table, run_local, summary
+    from flatwm.experiments.spec import check_tasks
 
     spec = load_spec(Path(args.spec))
     runs = expand(spec, Path(args.out))
-    if args.dry_run:
+    for note in check_tasks(runs):
+        print(f"flatwm sweep: warning: {note}", file=sys.stderr)
+    if args.dry_run:  # reads the run directories, writes nothing
         print(f"{len(runs)} runs of sweep {spec['name']!r} under {Path(args.out) / str(spec['name'])}:")
         for r in runs:
-            print(f"  {r.id}  {run_state(r.run_dir):9s}  {r.label()}")
+            state, why = examine(r.run_dir)
+            print(f"  {r.id}  {state:10s}  {r.label()}{'  (' + why + ')' if why else ''}")
         return 0
     workers = args.workers or default_workers(args.threads)
     print(f"sweep {spec['name']!r}: {len(runs)} runs, {workers} workers x {args.threads} threads, engine {args.engine}")
@@ -194,11 +198,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         outcomes = run_ray(runs, args.threads, args.gpus, args.retries, args.address, report, live, args.progress_every)
     else:
         outcomes = run_local(runs, workers, args.threads, args.retries, report, live, args.progress_every)
-    failed = [o for o in outcomes if o.status == "failed"]
-    print(
-        f"{len(outcomes) - len(failed)} of {len(outcomes)} runs complete; {len(failed)} failed (tracebacks in failure.txt)"
-    )
-    return 1 if failed else 0
+    line, code = summary(outcomes)
+    print(line)
+    return code
 
 
 def cmd_diagnose(args: argparse.Namespace) -> int:
@@ -206,15 +208,29 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
 
     runs = find_runs(Path(args.path))
     print(f"{'run':60s} {'lambda_max':>11s} {'R1':>10s} {'bound (no Omega)':>17s} {'|V - V-hat|':>12s}")
+    skipped = 0
     for run_dir in runs:
-        r = diagnose_run(run_dir, batches=args.batches, k=args.k, rho=args.rho, max_iter=args.max_iter, slq=args.slq)
+        try:
+            r = diagnose_run(
+                run_dir, batches=args.batches, k=args.k, rho=args.rho, max_iter=args.max_iter, slq=args.slq
+            )
+        except (ValueError, KeyError, TypeError, OSError, ImportError) as err:  # one bad run stops no other
+            print(f"flatwm diagnose: warning: skipped {run_dir}: {err}", file=sys.stderr)
+            skipped += 1
+            continue
         measured = r["measured_value_error"]
         shown = f"{measured['mean_abs_error']:12.3f}" if measured else f"{'-':>12s}"
         print(
             f"{str(run_dir)[-60:]:60s} {r['lambda_max_mean']:11.4g} {r['r1']['mean']:10.3g} "
             f"{r['bound']['value_error_bound_without_omega']:17.4g} {shown}"
         )
-    print(f"wrote {OUTPUT} in {len(runs)} run director{'y' if len(runs) == 1 else 'ies'}")
+    done = len(runs) - skipped
+    if not done:
+        raise ConfigError(f"none of the {len(runs)} runs could be diagnosed (warnings above)")
+    print(
+        f"wrote {OUTPUT} in {done} run director{'y' if done == 1 else 'ies'}"
+        + (f"; skipped {skipped} (warnings above)" if skipped else "")
+    )
     return 0
 
 
@@ -232,14 +248,28 @@ def cmd_report(args: argparse.Namespace) -> int:
     )
     from flatwm.report.tables import comparisons, markdown, returns_table
 
-    records = load_runs([Path(p) for p in args.runs])
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} is a file; give a directory for report.md and its figures")
+    skipped: list[str] = []
+
+    def skip(run_dir: Path, problem: str) -> None:  # one bad run stops no other
+        print(f"flatwm report: warning: skipped {run_dir}: {problem}", file=sys.stderr)
+        skipped.append(problem)
+
+    records = load_runs([Path(p) for p in args.runs], skip)
+    if not records:
+        raise ConfigError(f"none of the {len(skipped)} run directories could be read: {skipped[0]}")
+    methods = sorted({r.method for r in records})
+    for flag, given in (("--treated", args.treated), ("--control", args.control)):
+        if given and given not in methods:
+            raise ConfigError(f"{flag} {given!r} matches no run; the runs' methods are {methods}")
     agents = sorted({r.agent for r in records})
     default = agents[0] if len(agents) == 1 else "tdmpc2"
     treated = args.treated or f"{default}_sam"
     control = args.control or default
     cells = returns_table(records, args.step)
     comp = comparisons(cells, treated, control)
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     unfinished = [r for r in records if not r.finished]
     text = f"# flatwm report\n\n{len(records)} runs from {', '.join(args.runs)}."
@@ -248,6 +278,9 @@ def cmd_report(args: argparse.Namespace) -> int:
             f" {len(unfinished)} of them have not reached their budget (still running, or stopped): "
             "tables compare at the last step every run of a task reached."
         )
+    if skipped:
+        text += f"\n\n{len(skipped)} run directories could not be read and are left out:\n\n"
+        text += "\n".join(f"- {problem}" for problem in skipped)
     text += "\n\n" + markdown(cells, comp, treated, control)
     text += "\n" + atari_section(cells, treated, control)
     for section in (

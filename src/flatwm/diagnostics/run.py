@@ -31,6 +31,7 @@ from flatwm.config import from_dict
 from flatwm.diagnostics.density import density, hessian_spectrum_slq
 from flatwm.diagnostics.hessian import hessian_top_eigenvalues
 from flatwm.diagnostics.sharpness import first_order_sharpness
+from flatwm.experiments.local import UNREADABLE, unreadable
 from flatwm.train import checkpoint
 from flatwm.train.run import setup
 
@@ -69,7 +70,11 @@ def diagnose_run(
     slq: bool = False,
     seed: int = 0,
 ) -> dict[str, Any]:
-    state = checkpoint.load(run_dir / checkpoint.CHECKPOINT)
+    path = run_dir / checkpoint.CHECKPOINT
+    try:
+        state = checkpoint.load(path)
+    except UNREADABLE as err:
+        raise ValueError(unreadable(path, err)) from None
     if state["buffer"] is None:
         raise ValueError(
             f"{run_dir} was trained with save_buffer=false: its checkpoint has no replay data to diagnose on"

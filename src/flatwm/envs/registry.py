@@ -71,16 +71,28 @@ def import_modules(modules: str) -> None:
             ) from err
 
 
-def make(task: str, seed: int, imports: str = "") -> Env:
-    """The environment ``task`` seeded with ``seed``, after importing the comma-separated ``imports``."""
-    import_modules(imports)
+# up to this many valid names are listed in an unknown task's error (gym's registry is larger)
+LISTED_NAMES = 100
+
+
+def check_task(task: str) -> None:
+    """Refuse a task its suite does not know, naming the close ones and the valid ones."""
     suite, name = _split(task)
-    module = _module(suite)
-    known = module.task_names()
+    known = _module(suite).task_names()
     if known and name not in known:
         near = difflib.get_close_matches(name, known, n=3, cutoff=0.4)
         hint = f"; did you mean {', '.join(f'{suite}/{n}' for n in near)}?" if near else ""
-        raise ValueError(
-            f"unknown task {task!r}{hint} ({len(known)} {suite} tasks; see flatwm.envs.task_names({suite!r}))"
+        valid = (
+            f"{suite} tasks: {', '.join(known)}"
+            if len(known) <= LISTED_NAMES
+            else f"{len(known)} {suite} tasks; see flatwm.envs.task_names({suite!r})"
         )
-    return module.make(name, seed)
+        raise ValueError(f"unknown task {task!r}{hint} ({valid})")
+
+
+def make(task: str, seed: int, imports: str = "") -> Env:
+    """The environment ``task`` seeded with ``seed``, after importing the comma-separated ``imports``."""
+    import_modules(imports)
+    check_task(task)
+    suite, name = _split(task)
+    return _module(suite).make(name, seed)

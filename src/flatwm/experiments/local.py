@@ -1,50 +1,81 @@
-"""Run a sweep on this machine: a pool of worker processes, one run each at a time.
+"""Run a sweep on this machine: a supervisor that starts one worker process per run.
 
 Each run's state is read from its directory, so a second invocation picks up where the first
 stopped: a complete run is skipped, a run with a checkpoint is resumed, a failed run is tried
-again (its traceback kept in ``failure.txt``), and a failure never stops the other runs.
+again (its traceback kept in ``failure.txt``), and a failure never stops the other runs. A run
+whose lock another process holds is left alone, and a checkpoint that cannot be read is
+reported and kept, never deleted. A worker that dies (killed, out of memory) fails only its own
+run; SIGINT or SIGTERM stops the sweep: queued runs are not started, running ones are
+terminated (their last checkpoint stays), and ``status.json`` is written. Workers die with the
+supervisor, however it ends.
 """
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import json
 import multiprocessing as mp
 import os
+import pickle
+import signal
+import sys
+import threading
 import time
 import traceback
-from collections.abc import Callable, Iterable
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from collections import Counter, deque
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from multiprocessing.connection import wait as wait_any
 from pathlib import Path
 from typing import Any
 
+from flatwm.experiments.lock import RUN_LOCK_FILE, lock_held
 from flatwm.experiments.spec import Run
 from flatwm.train import checkpoint
 
 STATUS_FILE = "status.json"
+# what torch.load raises on an empty, torn or foreign file
+UNREADABLE = (OSError, EOFError, RuntimeError, ValueError, KeyError, TypeError, pickle.UnpicklingError)
+# seconds a stopped worker gets to exit after SIGTERM before it is killed
+STOP_GRACE = 10.0
+# a run in one of these states is not started: its outcome says why
+BLOCKED = {"locked": "locked", "unreadable": "attention"}
 
 
 @dataclass
 class Outcome:
     run: Run
-    status: str  # complete | failed | skipped
+    status: str  # complete | failed | skipped | locked | attention | stopped
     seconds: float = 0.0
     error: str = ""
     attempts: int = 0
 
 
-def run_state(run_dir: Path) -> str:
-    """``complete``, ``resumable`` (a checkpoint to continue from), ``failed`` or ``new``."""
+def examine(run_dir: Path) -> tuple[str, str]:
+    """The run's state and, for a run that must not be started, why: ``complete``,
+    ``resumable`` (a checkpoint to continue from), ``failed``, ``new``, ``locked`` (another
+    process holds its lock) or ``unreadable`` (a checkpoint that cannot be loaded; kept)."""
+    if lock_held(run_dir):
+        return "locked", f"another process holds {run_dir / RUN_LOCK_FILE}"
     path = run_dir / checkpoint.CHECKPOINT
     if path.exists():
         try:
-            return "complete" if checkpoint.load(path, mmap=True)["loop"]["complete"] else "resumable"
-        except (OSError, RuntimeError, KeyError, EOFError) as err:  # a torn file: start over
-            (run_dir / "failure.txt").write_text(f"unreadable checkpoint, restarting: {err}\n")
-            path.unlink()
-            return "new"
-    return "failed" if (run_dir / "failure.txt").exists() else "new"
+            return ("complete" if checkpoint.load(path, mmap=True)["loop"]["complete"] else "resumable"), ""
+        except UNREADABLE as err:
+            return "unreadable", f"{unreadable(path, err)} (kept: move or delete it to run again)"
+    return ("failed" if (run_dir / "failure.txt").exists() else "new"), ""
+
+
+def unreadable(path: Path, err: BaseException) -> str:
+    """A one-line account of a checkpoint that cannot be loaded."""
+    return f"unreadable checkpoint {path}: {(str(err).strip().splitlines() or [type(err).__name__])[0]}"
+
+
+def run_state(run_dir: Path) -> str:
+    return examine(run_dir)[0]
 
 
 def execute(run: Run, retries: int) -> Outcome:
@@ -54,9 +85,11 @@ def execute(run: Run, retries: int) -> Outcome:
     start = time.perf_counter()
     error = ""
     for attempt in range(retries + 1):
-        state = run_state(run.run_dir)
+        state, why = examine(run.run_dir)
         if state == "complete":
             return Outcome(run, "complete", time.perf_counter() - start, attempts=attempt)
+        if state in BLOCKED:
+            return Outcome(run, BLOCKED[state], time.perf_counter() - start, error=why, attempts=attempt)
         cfg = run.config()
         cfg.resume = state == "resumable"
         if state in ("new", "failed") and run.run_dir.exists():
@@ -116,41 +149,180 @@ def run_local(
     progress: Callable[[set[str]], None] | None = None,
     every: float = 60.0,
 ) -> list[Outcome]:
-    """Run everything not complete yet; ``report(outcome, done, total)`` after each run, and
-    ``progress(finished_ids)`` every ``every`` seconds in which no run finished."""
+    """Run everything not complete yet, at most ``workers`` at once, each in a worker process of
+    its own; ``report(outcome, done, total)`` after each run, and ``progress(finished_ids)``
+    every ``every`` seconds in which no run finished. On SIGINT or SIGTERM the runs not finished
+    get a ``stopped`` outcome."""
     runs = list(runs)
     todo, outcomes = split_done(runs, report)
     total = len(runs)
-    if not todo:
-        return outcomes
+    queue = deque(todo)
     ctx = mp.get_context("spawn")  # a fresh interpreter per worker: no shared torch or env state
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        pending: dict[Future, Run] = {pool.submit(execute, with_threads(r, threads_per_run), retries): r for r in todo}
-        while pending:
-            finished, _ = wait(pending, timeout=every if progress else None, return_when=FIRST_COMPLETED)
-            if not finished and progress:
+    live: dict[Connection, tuple[Any, Run]] = {}
+
+    def finish(outcome: Outcome) -> None:
+        outcomes.append(outcome)
+        if report:
+            report(outcome, len(outcomes), total)
+
+    with stop_signals() as stopped:
+        last = time.monotonic()
+        while (queue or live) and not stopped:
+            while queue and len(live) < workers and not stopped:
+                run = queue.popleft()
+                state, why = examine(run.run_dir)  # again: another process may have taken it since
+                if state in BLOCKED:
+                    finish(Outcome(run, BLOCKED[state], error=why))
+                    continue
+                receive, send = ctx.Pipe(duplex=False)
+                process = ctx.Process(
+                    target=_worker, args=(with_threads(run, threads_per_run), retries, send, os.getpid())
+                )
+                process.start()
+                send.close()  # the worker's end: EOF here once the worker is gone, however it ended
+                live[receive] = (process, run)
+            # a short timeout: a stop signal is acted on within a second
+            for conn in wait_any(list(live), timeout=1.0) if live else []:
+                process, run = live.pop(conn)  # type: ignore[index]
+                finish(_collect(conn, process, run))
+                last = time.monotonic()
+            if progress and time.monotonic() - last >= every:
                 progress({o.run.id for o in outcomes})
-            for future in finished:
-                run = pending.pop(future)
-                try:
-                    outcome = future.result()
-                except Exception as err:  # noqa: BLE001 - a worker that died (e.g. killed) fails only its run
-                    outcome = Outcome(run, "failed", error=repr(err))
-                outcomes.append(outcome)
-                if report:
-                    report(outcome, len(outcomes), total)
+                last = time.monotonic()
+        if stopped:
+            name = signal.Signals(stopped[0]).name
+            _stop(list(live.values()))
+            for conn, (process, run) in live.items():
+                outcome = _receive(conn, process)  # one may have finished as it was stopped
+                outcomes.append(outcome or Outcome(run, "stopped", error=f"stopped by {name} while running"))
+            outcomes += [Outcome(r, "stopped", error=f"stopped by {name} before it started") for r in queue]
     write_summary(runs, outcomes)
     return outcomes
 
 
+@contextmanager
+def stop_signals() -> Iterator[list[int]]:
+    """While inside, SIGINT and SIGTERM are recorded in the yielded list instead of ending the
+    process, so the caller can stop its workers and write its status first."""
+    got: list[int] = []
+    if threading.current_thread() is not threading.main_thread():  # only the main thread may set handlers
+        yield got
+        return
+    previous = {s: signal.signal(s, lambda signum, _frame: got.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield got
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+def _worker(run: Run, retries: int, send: Connection, parent: int) -> None:
+    """A worker process: dies with its parent, runs ``run``, sends back the outcome."""
+    os.setpgrp()  # its own group: a terminal's Ctrl-C reaches the supervisor, which stops it
+    _die_with_parent(parent)
+    send.send(execute(run, retries))
+    send.close()
+
+
+def _die_with_parent(parent: int) -> None:
+    """SIGTERM this process when ``parent`` ends, so a killed supervisor leaves no orphan."""
+    if sys.platform.startswith("linux"):
+        pr_set_pdeathsig = 1
+        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
+    else:  # no prctl: poll the parent instead
+
+        def watch() -> None:
+            while os.getppid() == parent:
+                time.sleep(1.0)
+            os.kill(os.getpid(), signal.SIGTERM)
+
+        threading.Thread(target=watch, daemon=True).start()
+    if os.getppid() != parent:  # it ended before the line above took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+def _collect(conn: Connection, process: Any, run: Run) -> Outcome:
+    """The outcome a worker sent; if it died without one, a failure recorded in its failure.txt."""
+    outcome = _receive(conn, process)
+    if outcome is not None:
+        return outcome
+    code = process.exitcode
+    how = f"killed by {signal.Signals(-code).name}" if code < 0 else f"exited with code {code}"
+    return record_death(run, f"the worker process of this run died ({how}) before reporting an outcome")
+
+
+def _receive(conn: Connection, process: Any) -> Outcome | None:
+    """What the worker sent, or None if it ended without sending; waits for it to exit."""
+    try:
+        return conn.recv() if conn.poll() else None
+    except EOFError:  # it closed its end (by exiting) without sending
+        return None
+    finally:
+        conn.close()
+        process.join()
+
+
+def record_death(run: Run, error: str) -> Outcome:
+    """A run whose worker died: failed, with the reason in its failure.txt."""
+    run.run_dir.mkdir(parents=True, exist_ok=True)
+    (run.run_dir / "failure.txt").write_text(error + "\n")
+    return Outcome(run, "failed", error=error)
+
+
+def _stop(live: list[tuple[Any, Run]]) -> None:
+    """SIGTERM each worker's process group, then SIGKILL those still there after STOP_GRACE."""
+    for sig, grace in ((signal.SIGTERM, STOP_GRACE), (signal.SIGKILL, 0.0)):
+        for process, _ in live:
+            if process.is_alive():
+                try:
+                    os.killpg(process.pid, sig)  # the worker and anything it started
+                except ProcessLookupError:  # not yet in its own group (or just gone)
+                    with suppress(ProcessLookupError):
+                        os.kill(process.pid, sig)
+        deadline = time.monotonic() + grace
+        for process, _ in live:
+            process.join(max(0.0, deadline - time.monotonic()))
+
+
 def split_done(runs: list[Run], report: Callable[[Outcome, int, int], None] | None) -> tuple[list[Run], list[Outcome]]:
-    """The runs still to do, and a ``skipped`` outcome (reported) for each complete one."""
-    todo = [r for r in runs if run_state(r.run_dir) != "complete"]
-    skipped = [Outcome(r, "skipped") for r in runs if r not in todo]
-    for i, o in enumerate(skipped):
+    """The runs still to do, and an outcome (reported) for each that is not: ``skipped`` for a
+    complete run, ``locked`` or ``attention`` for one that must not be started."""
+    todo, done = [], []
+    for r in runs:
+        state, why = examine(r.run_dir)
+        if state == "complete":
+            done.append(Outcome(r, "skipped"))
+        elif state in BLOCKED:
+            done.append(Outcome(r, BLOCKED[state], error=why))
+        else:
+            todo.append(r)
+    for i, o in enumerate(done):
         if report:
             report(o, i + 1, len(runs))
-    return todo, skipped
+    return todo, done
+
+
+# what a summary says of the runs in each status that is not a success
+NOT_DONE = {
+    "failed": "failed (tracebacks in failure.txt)",
+    "attention": "need attention (an unreadable checkpoint, kept)",
+    "locked": "left alone (another process holds the run's lock)",
+    "stopped": "stopped (run the sweep again to go on)",
+}
+# the exit code of a sweep a signal stopped, as a shell reports a process ended by SIGINT
+STOPPED_CODE = 130
+
+
+def summary(outcomes: list[Outcome]) -> tuple[str, int]:
+    """The sweep's one-line summary and exit code: 0 if every run is complete, 130 if a signal
+    stopped it, else 1."""
+    counts = Counter(o.status for o in outcomes)
+    done = counts["complete"] + counts["skipped"]
+    line = f"{done} of {len(outcomes)} runs complete; {counts['failed']} failed (tracebacks in failure.txt)"
+    line += "".join(f"; {counts[s]} {what}" for s, what in NOT_DONE.items() if s != "failed" and counts[s])
+    if counts["stopped"]:
+        return f"sweep stopped: {line}", STOPPED_CODE
+    return line, 0 if done == len(outcomes) else 1
 
 
 def with_threads(run: Run, threads: int) -> Run:
@@ -165,6 +337,7 @@ def write_summary(runs: list[Run], outcomes: list[Outcome]) -> None:
     if not runs:
         return
     root = runs[0].run_dir.parents[3]
+    root.mkdir(parents=True, exist_ok=True)  # a sweep stopped before its first run began
     by_id = {o.run.id: o for o in outcomes}
     rows: list[dict[str, Any]] = []
     for r in runs:

@@ -3,15 +3,27 @@
 Locally (no ``address``) a Ray instance is started on this machine; on a cluster pass its
 address (``ray start --head`` on one node, ``ray start --address=HEAD:6379`` on the others, e.g.
 inside a SLURM allocation; see the README). Skipping, resuming and failure isolation are the
-local engine's: a task runs :func:`flatwm.experiments.local.execute`.
+local engine's: a task runs :func:`flatwm.experiments.local.execute`. A task whose worker
+dies fails only its run (the reason in its ``failure.txt``); SIGINT or SIGTERM cancels the
+queued and running tasks (their last checkpoints stay) and writes ``status.json``.
 """
 
 from __future__ import annotations
 
 import os
+import signal
+import time
 from collections.abc import Callable, Iterable
 
-from flatwm.experiments.local import Outcome, execute, split_done, with_threads, write_summary
+from flatwm.experiments.local import (
+    Outcome,
+    execute,
+    record_death,
+    split_done,
+    stop_signals,
+    with_threads,
+    write_summary,
+)
 from flatwm.experiments.spec import Run
 
 
@@ -42,20 +54,29 @@ def run_ray(
         try:
             task = ray.remote(num_cpus=threads_per_run, num_gpus=gpus_per_run, max_retries=0)(execute)
             pending = {task.remote(with_threads(r, threads_per_run), retries): r for r in todo}
-            while pending:
-                done, _ = ray.wait(list(pending), num_returns=1, timeout=every if progress else None)
-                if not done:
-                    if progress:
+            with stop_signals() as stopped:  # after ray.init, which sets handlers of its own
+                last = time.monotonic()
+                while pending and not stopped:
+                    # a short timeout: a stop signal is acted on within a second
+                    done, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
+                    for ref in done:
+                        run = pending.pop(ref)
+                        try:
+                            outcome = ray.get(ref)
+                        except Exception as err:  # noqa: BLE001 - a lost worker or node fails only its run
+                            outcome = record_death(run, f"the Ray task of this run died: {err!r}")
+                        outcomes.append(outcome)
+                        last = time.monotonic()
+                        if report:
+                            report(outcome, len(outcomes), len(runs))
+                    if progress and time.monotonic() - last >= every:
                         progress({o.run.id for o in outcomes})
-                    continue
-                run = pending.pop(done[0])
-                try:
-                    outcome = ray.get(done[0])
-                except Exception as err:  # noqa: BLE001 - a lost worker or node fails only its run
-                    outcome = Outcome(run, "failed", error=repr(err))
-                outcomes.append(outcome)
-                if report:
-                    report(outcome, len(outcomes), len(runs))
+                        last = time.monotonic()
+                if stopped:
+                    name = signal.Signals(stopped[0]).name
+                    for ref, run in pending.items():
+                        ray.cancel(ref, force=True)  # kills its worker: the last checkpoint stays
+                        outcomes.append(Outcome(run, "stopped", error=f"stopped by {name}"))
         finally:
             if started:
                 ray.shutdown()

@@ -20,11 +20,13 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import yaml
 from omegaconf import OmegaConf
 
 from flatwm.agents import agent_module
@@ -80,11 +82,42 @@ def _as_list(spec: Mapping[str, Any], key: str) -> list[Any]:
 def load_spec(path: Path) -> dict[str, Any]:
     if not path.exists():
         raise FileNotFoundError(f"no sweep spec at {path}")
-    spec = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+    try:
+        spec = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f"{path}:{mark.line + 1}" if mark else str(path)
+        problem = getattr(err, "problem", None) or str(err).splitlines()[0]
+        raise ConfigError(f"{where}: the sweep spec is not valid YAML: {problem}") from None
     if not isinstance(spec, dict):
         raise ConfigError(f"{path} must hold a mapping with keys {sorted(SPEC_KEYS)}")
     spec.setdefault("name", path.stem)
     return spec
+
+
+def _dir_name(what: str, value: str) -> str:
+    """``value`` as one directory below ``--out``: a name with a path separator, or ``.`` or
+    ``..``, would put runs elsewhere (``name: ../../x``)."""
+    if value in ("", ".", "..") or "/" in value or os.sep in value or "\0" in value:
+        raise ConfigError(
+            f"sweep spec {what} {value!r} is not a plain directory name (no '/', not '.' or '..'): "
+            "its runs would be written outside --out"
+        )
+    return value
+
+
+def check_tasks(runs: list[Run]) -> list[str]:
+    """Refuse a task whose suite or name is unknown, naming the valid ones; returns a note for
+    each suite whose packages are not installed here (its names cannot be checked)."""
+    from flatwm.envs.registry import check_task
+
+    notes: dict[str, str] = {}
+    for task in sorted({r.task for r in runs}):
+        try:
+            check_task(task)
+        except ImportError as err:
+            notes.setdefault(task.partition("/")[0], f"tasks not checked: {err}")
+    return list(notes.values())
 
 
 def expand(spec: Mapping[str, Any], out: Path) -> list[Run]:
@@ -97,7 +130,7 @@ def expand(spec: Mapping[str, Any], out: Path) -> list[Run]:
     for v in variants:
         if not isinstance(v, Mapping) or "name" not in v or set(v) - {"name", "overrides"}:
             raise ConfigError(f"each variant is {{name: ..., overrides: {{...}}}}, got {v!r}")
-    names = [v["name"] for v in variants]
+    names = [_dir_name("variant name", str(v["name"])) for v in variants]
     if len(set(names)) != len(names):
         raise ConfigError(f"variant names must be unique, got {names}")
     grid = dict(spec.get("grid") or {})
@@ -123,8 +156,9 @@ def expand(spec: Mapping[str, Any], out: Path) -> list[Run]:
             except ConfigError as err:
                 raise ConfigError(f"run {label}: {err}") from None
             rid = run_id(cfg)
-            cell_dir = "-".join(f"{k}={v}" for k, v in cell.items()) or "_"
-            run_dir = out / name / task.replace("/", "-") / variant["name"] / cell_dir / f"seed{seed}-{rid}"
+            cell_dir = _dir_name("grid point", "-".join(f"{k}={v}" for k, v in cell.items()) or "_")
+            parts = [_dir_name("name", name), _dir_name("task", task.replace("/", "-")), str(variant["name"]), cell_dir]
+            run_dir = out.joinpath(*parts, f"seed{seed}-{rid}")
             runs.append(
                 Run(rid, name, task, int(seed), variant["name"], cell, {**overrides, "run_dir": str(run_dir)}, run_dir)
             )

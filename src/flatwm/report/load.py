@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import csv
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 # each agent's default sam.target, the paper's setting for it
 DEFAULT_TARGETS = {"tdmpc2": "dynamics", "twister": "world_model"}
+T = TypeVar("T")
 
 
 @dataclass
@@ -59,26 +61,69 @@ def find_run_dirs(paths: list[Path]) -> list[Path]:
     return sorted(set(found))
 
 
-def load_runs(paths: list[Path]) -> list[RunRecord]:
+class RunError(ValueError):
+    """A run directory that cannot be read; the message names the file and the problem."""
+
+
+def parse_file(path: Path, read: Callable[[Path], T]) -> T:
+    """``read(path)``, its errors turned into a :class:`RunError` naming ``path``."""
+    try:
+        return read(path)
+    except KeyError as err:
+        raise RunError(f"{path}: no {err} column or key") from None
+    except (OSError, ValueError, TypeError) as err:
+        raise RunError(f"{path}: {err}") from None
+
+
+def _config(path: Path) -> dict[str, Any]:
+    cfg = json.loads(path.read_text())
+    sam = cfg.get("sam", {})
+    if not isinstance(sam, dict):
+        raise TypeError(f"'sam' is {sam!r}, not a mapping")
+    return {
+        "agent": str(cfg["agent"]),
+        "task": str(cfg["task"]),
+        "seed": int(cfg["seed"]),
+        "sam": dict(sam),
+        "steps": int(cfg.get("steps", 0)),
+    }
+
+
+def _last_train_row(path: Path) -> tuple[int, float | None]:
+    rows = _rows(path)
+    last = rows[-1] if rows else {}
+    return int(last.get("step") or 0), float(last["steps_per_second"]) if last.get("steps_per_second") else None
+
+
+def load_run(run_dir: Path) -> RunRecord:
+    """One run directory; raises :class:`RunError` naming the file it cannot read."""
+    cfg = parse_file(run_dir / "config.json", _config)
+    evals = parse_file(run_dir / "eval.csv", lambda p: {int(r["step"]): float(r["episode_reward"]) for r in _rows(p)})
+    values = parse_file(run_dir / "value_error.csv", lambda p: [{k: float(v) for k, v in r.items()} for r in _rows(p)])
+    last_step, speed = parse_file(run_dir / "train.csv", _last_train_row)
+    return RunRecord(
+        run_dir,
+        cfg["agent"],
+        cfg["task"],
+        cfg["seed"],
+        cfg["sam"],
+        evals,
+        values,
+        steps=cfg["steps"],
+        last_step=last_step,
+        steps_per_second=speed,
+    )
+
+
+def load_runs(paths: list[Path], skip: Callable[[Path, str], None] | None = None) -> list[RunRecord]:
+    """Every run directory in or below ``paths``. One that cannot be read raises
+    :class:`RunError`, or, given ``skip``, is left out and passed to it with the problem."""
     records = []
     for run_dir in find_run_dirs(paths):
-        cfg = json.loads((run_dir / "config.json").read_text())
-        evals = {int(r["step"]): float(r["episode_reward"]) for r in _rows(run_dir / "eval.csv")}
-        values = [{k: float(v) for k, v in r.items()} for r in _rows(run_dir / "value_error.csv")]
-        train = _rows(run_dir / "train.csv")
-        last = train[-1] if train else {}
-        records.append(
-            RunRecord(
-                run_dir,
-                cfg["agent"],
-                cfg["task"],
-                int(cfg["seed"]),
-                dict(cfg.get("sam", {})),
-                evals,
-                values,
-                steps=int(cfg.get("steps", 0)),
-                last_step=int(last.get("step") or 0),
-                steps_per_second=float(last["steps_per_second"]) if last.get("steps_per_second") else None,
-            )
-        )
+        try:
+            records.append(load_run(run_dir))
+        except RunError as err:
+            if skip is None:
+                raise
+            skip(run_dir, str(err))
     return records

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from flatwm.report.load import DEFAULT_TARGETS, RunRecord
+from flatwm.report.load import DEFAULT_TARGETS, RunError, RunRecord, parse_file
 from flatwm.report.stats import sem
 
 
@@ -146,20 +146,30 @@ def attachment_section(records: list[RunRecord]) -> str:
 # ---- the top Hessian eigenvalue ---------------------------------------------------------------
 
 
+def _diagnostics(path: Path) -> dict[str, Any]:
+    d = json.loads(path.read_text())
+    return {"lambda_max_mean": float(d["lambda_max_mean"]), "r1": float(d["r1"]["mean"]), "step": d["step"]}
+
+
 def hessian_section(records: list[RunRecord]) -> str:
     """lambda_max of the dynamics loss per task and method, from each run's ``diagnostics.json``."""
     found: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
-    missing = 0
+    missing, unreadable = 0, []
     for r in records:
         path = r.run_dir / "diagnostics.json"
-        if path.exists():
-            found[(r.task, r.method)].append(json.loads(path.read_text()))
-        else:
+        if not path.exists():
             missing += 1
+            continue
+        try:
+            found[(r.task, r.method)].append(parse_file(path, _diagnostics))
+        except RunError as err:
+            unreadable.append(str(err))
+    torn = [f"\n{len(unreadable)} run(s) have an unreadable diagnostics.json and are left out:"] if unreadable else []
+    torn += [f"- {u}" for u in unreadable]
     lines = ["## Top Hessian eigenvalue of the dynamics loss", ""]
     if not found:
         lines.append(f"No run has diagnostics yet ({missing} without): run `flatwm diagnose` on the runs first.")
-        return "\n".join(lines) + "\n"
+        return "\n".join(lines + torn) + "\n"
     paper = {p["task"]: p for p in _paper("paper_table8_hessian.csv")}
     lines += [
         "| task | method | runs | lambda_max (mean ± SEM) | R1 | step | the paper's |",
@@ -167,7 +177,7 @@ def hessian_section(records: list[RunRecord]) -> str:
     ]
     for (task, method), diags in sorted(found.items()):
         lam = [d["lambda_max_mean"] for d in diags]
-        r1 = [d["r1"]["mean"] for d in diags]
+        r1 = [d["r1"] for d in diags]
         ref = paper.get(_short(task), {}).get(f"{method}_lambda_max")
         lines.append(
             f"| {task} | {method} | {len(diags)} | {_spread(lam)} | {np.mean(r1):.3g} | "
@@ -175,7 +185,7 @@ def hessian_section(records: list[RunRecord]) -> str:
         )
     if missing:
         lines.append(f"\n{missing} run(s) have no diagnostics.json and are left out.")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + torn) + "\n"
 
 
 # ---- value error ------------------------------------------------------------------------------

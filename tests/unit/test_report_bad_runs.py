@@ -1,0 +1,85 @@
+"""One bad run directory stops neither a report nor a diagnose; every error names its file."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from flatwm.cli import main
+from flatwm.report.load import RunError, load_runs
+
+
+def fake_run(root: Path, name: str, seed: int, rho: float) -> Path:
+    run_dir = root / name
+    run_dir.mkdir(parents=True)
+    cfg = {"agent": "tdmpc2", "task": "dmc/dog-run", "seed": seed, "sam": {"rho": rho, "target": "dynamics"}}
+    (run_dir / "config.json").write_text(json.dumps(cfg))
+    (run_dir / "eval.csv").write_text(f"step,episode_reward\n0,1.0\n1000,{100 + seed + 1000 * rho}\n")
+    return run_dir
+
+
+def runs(root: Path) -> tuple[Path, Path]:
+    for seed in (1, 2):
+        fake_run(root, f"base{seed}", seed, 0.0)
+        fake_run(root, f"sam{seed}", seed, 2.5e-5)
+    torn = fake_run(root, "torn", 3, 0.0)
+    (torn / "config.json").write_text('{"agent":\n')
+    renamed = fake_run(root, "renamed", 3, 2.5e-5)
+    (renamed / "eval.csv").write_text("step,reward\n0,1.0\n")
+    return torn, renamed
+
+
+def test_a_report_skips_bad_runs_naming_the_file(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    torn, renamed = runs(tmp_path / "runs")
+    with pytest.raises(RunError, match=rf"^{torn / 'config.json'}: Expecting"):
+        load_runs([torn])
+    with pytest.raises(RunError, match=rf"^{renamed / 'eval.csv'}: no 'episode_reward' column"):
+        load_runs([renamed])
+    (tmp_path / "runs" / "sam1" / "diagnostics.json").write_text("{")
+    out = tmp_path / "report"
+    assert main(["report", str(tmp_path / "runs"), "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert f"warning: skipped {torn}: {torn / 'config.json'}: Expecting value" in err
+    assert f"warning: skipped {renamed}: {renamed / 'eval.csv'}: no 'episode_reward' column" in err
+    text = (out / "report.md").read_text()
+    assert "4 runs from" in text and "2 run directories could not be read" in text and str(torn) in text
+    assert f"unreadable diagnostics.json and are left out:\n- {tmp_path / 'runs' / 'sam1' / 'diagnostics.json'}" in text
+    assert "| dmc/dog-run | tdmpc2 | 1000 | 2 |" in text  # the good runs are all there
+
+    assert main(["report", str(torn), "--out", str(tmp_path / "none")]) == 2
+    assert f"{torn / 'config.json'}: Expecting value" in capsys.readouterr().err
+    assert not (tmp_path / "none").exists()
+
+
+def test_a_report_refuses_a_method_no_run_has_and_an_out_that_is_a_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    runs(tmp_path / "runs")
+    out = tmp_path / "report"
+    assert main(["report", str(tmp_path / "runs"), "--out", str(out), "--treated", "foo"]) == 2
+    err = capsys.readouterr().err
+    assert "--treated 'foo' matches no run; the runs' methods are ['tdmpc2', 'tdmpc2_sam']" in err
+    assert main(["report", str(tmp_path / "runs"), "--out", str(out), "--control", "bar"]) == 2
+    assert "--control 'bar' matches no run" in capsys.readouterr().err
+    assert not out.exists()
+    out.write_text("mine\n")
+    assert main(["report", str(tmp_path / "runs"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"--out {out} is a file" in err
+    assert out.read_text() == "mine\n"
+
+
+def test_diagnose_goes_on_past_an_unreadable_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    bad = []
+    for name, content in (("a", b""), ("b", b"garbage")):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "checkpoint.pt").write_bytes(content)
+        bad.append(tmp_path / name / "checkpoint.pt")
+    assert main(["diagnose", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    for path in bad:  # the first did not stop the second, and each warning names its file
+        assert f"warning: skipped {path.parent}: unreadable checkpoint {path}: " in err
+        assert path.exists()
+    assert "none of the 2 runs could be diagnosed" in err and "Traceback" not in err

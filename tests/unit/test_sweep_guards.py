@@ -1,0 +1,133 @@
+"""What a sweep must not do: start a locked run, delete a file it cannot read, write outside --out."""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+
+from flatwm.cli import main
+from flatwm.config import ConfigError
+from flatwm.experiments import expand, load_spec
+from flatwm.experiments.lock import RUN_LOCK_FILE, lock_held
+from flatwm.experiments.local import examine, run_local, summary
+
+SPEC = {
+    "name": "guards",
+    "agent": "tdmpc2",
+    "tasks": ["dmc/cartpole-swingup"],
+    "seeds": [1],
+    "variants": [{"name": "base", "overrides": {"sam.rho": 0.0}}],
+    "overrides": {"steps": 1000, "seed_steps": 500, "progress": False},
+}
+
+
+def snapshot(root: Path) -> dict[str, tuple[int, bytes]]:
+    """Every file below ``root`` with its mtime and bytes: a dry run must leave it all as it was."""
+    return {str(p): (p.stat().st_mtime_ns, p.read_bytes()) for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@contextmanager
+def held_lock(run_dir: Path) -> Iterator[None]:
+    """The lock a training process holds on its run directory, taken here as another writer would."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    fd = os.open(run_dir / RUN_LOCK_FILE, os.O_RDWR | os.O_CREAT)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        yield
+    finally:
+        os.close(fd)
+
+
+def write_spec(path: Path, spec: dict) -> Path:
+    path.write_text(json.dumps(spec))  # JSON is YAML
+    return path
+
+
+def test_a_run_whose_lock_is_held_is_never_started(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    (run,) = expand(SPEC, tmp_path)
+    assert not lock_held(run.run_dir) and examine(run.run_dir)[0] == "new"
+    with held_lock(run.run_dir):
+        assert lock_held(run.run_dir)
+        before = snapshot(run.run_dir)
+        (outcome,) = run_local([run], workers=1, threads_per_run=1)
+        assert outcome.status == "locked" and RUN_LOCK_FILE in outcome.error
+        assert snapshot(run.run_dir) == before  # nothing trained, nothing written into the run
+        assert json.loads((tmp_path / "guards" / "status.json").read_text())[0]["status"] == "locked"
+        assert summary([outcome])[1] == 1
+        spec = write_spec(tmp_path / "guards.json", SPEC)
+        assert main(["sweep", str(spec), "--dry-run", "--out", str(tmp_path)]) == 0
+        assert " locked " in capsys.readouterr().out
+    assert not lock_held(run.run_dir)  # the OS dropped it with the descriptor: no stale lock
+    assert examine(run.run_dir)[0] == "new"
+
+
+@pytest.mark.parametrize("content", [b"", b"not a checkpoint", b"PK\x03\x04torn"])
+def test_an_unreadable_checkpoint_is_reported_and_kept(
+    tmp_path: Path, capsys: pytest.CaptureFixture, content: bytes
+) -> None:
+    (run,) = expand(SPEC, tmp_path)
+    run.run_dir.mkdir(parents=True)
+    (run.run_dir / "checkpoint.pt").write_bytes(content)
+    (run.run_dir / "eval.csv").write_text("step,episode_reward\n0,1.0\n")
+    spec = write_spec(tmp_path / "guards.json", SPEC)
+    before = snapshot(tmp_path)
+    assert main(["sweep", str(spec), "--dry-run", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert " unreadable " in out and f"unreadable checkpoint {run.run_dir / 'checkpoint.pt'}" in out
+    assert snapshot(tmp_path) == before  # the dry run wrote and deleted nothing at all
+
+    (outcome,) = run_local([run], workers=1, threads_per_run=1)
+    assert outcome.status == "attention" and "kept" in outcome.error
+    assert (run.run_dir / "checkpoint.pt").read_bytes() == content
+    assert sorted(p.name for p in run.run_dir.iterdir()) == ["checkpoint.pt", "eval.csv"]  # no failure.txt either
+    status = json.loads((tmp_path / "guards" / "status.json").read_text())
+    assert status[0]["status"] == "attention" and "unreadable checkpoint" in status[0]["error"]
+    line, code = summary([outcome])
+    assert code == 1 and "1 need attention" in line
+
+
+def test_names_that_would_leave_out_are_refused(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    for bad in ("../../x", "..", "a/b"):
+        with pytest.raises(ConfigError, match="not a plain directory name"):
+            expand({**SPEC, "name": bad}, out)
+        with pytest.raises(ConfigError, match="variant name .*not a plain directory name"):
+            expand({**SPEC, "variants": [{"name": bad, "overrides": {}}]}, out)
+    with pytest.raises(ConfigError, match="grid point .*not a plain directory name"):
+        expand({**SPEC, "grid": {"exp_name": ["../../up"]}}, out)
+    for r in expand({**SPEC, "grid": {"exp_name": ["fine"]}}, out):
+        assert r.run_dir.resolve().is_relative_to(out.resolve())
+    spec = write_spec(tmp_path / "escape.json", {**SPEC, "name": "../../escape"})
+    assert main(["sweep", str(spec), "--out", str(out)]) == 2
+    assert not (tmp_path.parent / "escape").exists() and not out.exists()
+
+
+def test_a_yaml_syntax_error_is_one_line_naming_file_and_line(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    spec = tmp_path / "broken.yaml"
+    spec.write_text("name: broken\ntasks: [dmc/cartpole-swingup\nseeds: [1]\n")
+    with pytest.raises(ConfigError, match=rf"^{spec}:\d+: the sweep spec is not valid YAML"):
+        load_spec(spec)
+    assert main(["sweep", str(spec), "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{spec}:" in err
+
+
+def test_a_dry_run_refuses_unknown_suites_and_tasks_naming_the_valid_ones(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    pytest.importorskip("dm_control")
+    spec = write_spec(tmp_path / "typo.json", {**SPEC, "tasks": ["dmc/cartpole-swingupp"]})
+    assert main(["sweep", str(spec), "--dry-run", "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "unknown task 'dmc/cartpole-swingupp'" in err and "dmc/cartpole-swingup" in err
+    assert "dmc tasks: " in err and "walker-walk" in err  # the valid names, listed
+    spec = write_spec(tmp_path / "suite.json", {**SPEC, "tasks": ["dcm/cartpole-swingup"]})
+    assert main(["sweep", str(spec), "--dry-run", "--out", str(tmp_path / "out")]) == 2
+    assert "unknown suite 'dcm'" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
