@@ -214,7 +214,8 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
             r = diagnose_run(
                 run_dir, batches=args.batches, k=args.k, rho=args.rho, max_iter=args.max_iter, slq=args.slq
             )
-        except (ValueError, KeyError, TypeError, OSError, ImportError) as err:  # one bad run stops no other
+        except (ValueError, KeyError, TypeError, OSError, ImportError, RuntimeError) as err:
+            # one bad run stops no other
             print(f"flatwm diagnose: warning: skipped {run_dir}: {err}", file=sys.stderr)
             skipped += 1
             continue

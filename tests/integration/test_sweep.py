@@ -66,7 +66,8 @@ def test_local_sweep_isolates_failures_skips_and_resumes(tmp_path: Path, monkeyp
         every=1.0,
     )
     # the live table: every unfinished run with its step out of its budget
-    assert tables and tables[0].startswith("progress: ") and "dmc/cartpole-swingup" in tables[-1]
+    # (the first table: it comes before any run finished, whatever the order the workers end in)
+    assert tables and tables[0].startswith("progress: ") and "dmc/cartpole-swingup" in tables[0]
     assert f"/{steps[runs[0].id]:<9d}" in tables[0]
     by_task = {}
     for o in outcomes:

@@ -14,8 +14,8 @@ import pytest
 from flatwm.cli import main
 from flatwm.config import ConfigError
 from flatwm.experiments import expand, load_spec
-from flatwm.experiments.lock import RUN_LOCK_FILE, lock_held
 from flatwm.experiments.local import examine, run_local, summary
+from flatwm.experiments.lock import RUN_LOCK_FILE, lock_held
 
 SPEC = {
     "name": "guards",
