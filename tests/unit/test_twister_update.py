@@ -11,7 +11,7 @@ import torch.nn.functional as F
 from flatwm.agents.twister import SAM_TARGETS, TwisterAgent, TwisterConfig
 from flatwm.buffers import StreamBuffer
 from flatwm.config import build
-from flatwm.train.seeding import replayed, torch_rng_snapshot
+from flatwm.rng import replayed, rng_snapshot
 from flatwm.world_models.twister import COMPONENTS
 
 SMALL = {
@@ -48,7 +48,7 @@ def batch(seed: int = 0) -> dict[str, torch.Tensor]:
 def test_replaying_the_generator_reproduces_the_first_pass_exactly() -> None:
     a, b = agent(), batch()
     a.model.train()
-    start = torch_rng_snapshot(a.device)
+    start = rng_snapshot(a.device)
     first, aux = a._wm_losses(b, None)
     params = a._params(COMPONENTS)
     with replayed(start):  # what SAM's second pass does, here at w + 0

@@ -1,7 +1,7 @@
 """Agents by name. Each module offers ``Config`` (its dataclass), ``make_agent(cfg, env, device)``,
-``make_trainer(cfg, env, agent, run_dir, device)`` (its training loop), ``replay(cfg, state)`` (a
-batch sampler over a checkpoint's replay) and ``describe(cfg, env)``;
-modules are imported only when asked for."""
+``LOOP`` (the training loop it needs, by name: ``episodes`` or ``stream``; ``flatwm.train.run``
+builds it, so agents never import the training layer), ``replay(cfg, state)`` (a batch sampler
+over a checkpoint's replay) and ``describe(cfg, env)``; modules are imported only when asked for."""
 
 from __future__ import annotations
 

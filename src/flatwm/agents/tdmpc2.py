@@ -23,7 +23,7 @@ from torch import Tensor
 from flatwm.config import ConfigError, RunConfig, choose, option
 from flatwm.optim import SAMConfig, sam_loss
 from flatwm.planners.mppi import MPPIConfig, plan, two_heads
-from flatwm.train.seeding import replayed, torch_rng_snapshot
+from flatwm.rng import replayed, rng_snapshot
 from flatwm.world_models.tdmpc2 import MODEL_SIZES, TDMPC2WorldModel, WorldModelDims
 
 # sam.target -> (world-model components perturbed, loss terms sharpened); the paper's Table 7
@@ -290,7 +290,7 @@ class TDMPC2Agent:
         next_z, td = self._targets(batch, p.get("encoder"))
         z0 = self.model.encode(batch["obs"][0], p.get("encoder"))
         consistency, zs = self._consistency(z0, batch, next_z, p.get("dynamics"))
-        heads_rng = torch_rng_snapshot(self.device)
+        heads_rng = rng_snapshot(self.device)
         terms = {"consistency": consistency, **self._head_losses(zs, batch, td, p)}
         return terms, {"z0": z0, "zs": zs, "next_z": next_z, "td": td, "heads_rng": heads_rng}
 
@@ -330,7 +330,7 @@ class TDMPC2Agent:
         loss terms at ``w``, the first pass's intermediates, and SAM's statistics."""
         sam = self.cfg.sam
         components, target_terms = SAM_TARGETS[sam.target]
-        start_rng = torch_rng_snapshot(self.device)
+        start_rng = rng_snapshot(self.device)
         terms, cache = self._model_losses(batch, None)
         scales = self._scales(terms)
         if sam.target == "policy":  # SAM acts in the policy step instead
@@ -388,7 +388,7 @@ class TDMPC2Agent:
         # draw the noise and the head pair once, so a SAM pass sees the same objective
         eps = torch.randn(*zs.shape[:-1], self.dims.action_dim, device=zs.device, dtype=zs.dtype)
         heads = two_heads(cfg.num_q)
-        rng = torch_rng_snapshot(self.device)
+        rng = rng_snapshot(self.device)
         loss, info = self._policy_loss(zs, eps, heads, None, update_scale=True)
         total, stats = loss, {}
         if cfg.sam.target == "policy":
@@ -459,6 +459,7 @@ class TDMPC2Agent:
 # ---- the agent registry's interface ---------------------------------------------------------
 
 Config = TDMPC2Config
+LOOP = "episodes"  # trained on whole episodes (flatwm.train.loop)
 
 
 def _episodic(cfg: TDMPC2Config, env_episodic: bool) -> bool:
@@ -467,12 +468,6 @@ def _episodic(cfg: TDMPC2Config, env_episodic: bool) -> bool:
 
 def make_agent(cfg: TDMPC2Config, env: Any, device: torch.device) -> TDMPC2Agent:
     return TDMPC2Agent(cfg, env.obs_dim, env.action_dim, env.max_episode_steps, _episodic(cfg, env.episodic), device)
-
-
-def make_trainer(cfg: TDMPC2Config, env: Any, agent: TDMPC2Agent, run_dir: Any, device: torch.device) -> Any:
-    from flatwm.train.loop import Trainer
-
-    return Trainer(cfg, env, agent, run_dir, device)
 
 
 def replay(cfg: TDMPC2Config, state: dict[str, Any]) -> tuple[Callable[[Any], dict[str, Tensor]], int]:

@@ -35,7 +35,7 @@ from flatwm.config import ConfigError, RunConfig, choose, option
 from flatwm.nn.transformer import KVCache
 from flatwm.nn.twohot import TwoHot
 from flatwm.optim import SAMConfig, sam_loss
-from flatwm.train.seeding import replayed, torch_rng_snapshot
+from flatwm.rng import replayed, rng_snapshot
 from flatwm.world_models.twister import (
     COMPONENTS,
     SCALES,
@@ -317,7 +317,7 @@ class TwisterAgent:
         loss terms at ``w``, the first pass's intermediates, and SAM's statistics."""
         sam = self.cfg.sam
         components, target_terms = SAM_TARGETS[sam.target]
-        start_rng = torch_rng_snapshot(self.device)
+        start_rng = rng_snapshot(self.device)
         terms, aux = self._wm_losses(batch, None)
         terms = {k: v.float() for k, v in terms.items()}
 
@@ -511,6 +511,7 @@ class TwisterAgent:
 # ---- the agent registry's interface ---------------------------------------------------------
 
 Config = TwisterConfig
+LOOP = "stream"  # trained on a stream of steps (flatwm.train.stream)
 
 
 def _env_shapes(env: Any) -> tuple[tuple[int, ...], int]:
@@ -522,12 +523,6 @@ def _env_shapes(env: Any) -> tuple[tuple[int, ...], int]:
 def make_agent(cfg: TwisterConfig, env: Any, device: torch.device) -> TwisterAgent:
     obs_shape, num_actions = _env_shapes(env)
     return TwisterAgent(cfg, obs_shape, num_actions, device)
-
-
-def make_trainer(cfg: TwisterConfig, env: Any, agent: TwisterAgent, run_dir: Any, device: torch.device) -> Any:
-    from flatwm.train.stream import StreamTrainer
-
-    return StreamTrainer(cfg, env, agent, run_dir, device)
 
 
 def replay(cfg: TwisterConfig, state: dict[str, Any]) -> tuple[Callable[[Any], dict[str, Tensor]], int]:

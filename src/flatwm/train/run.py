@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import torch
@@ -11,8 +12,9 @@ from flatwm.agents import agent_module
 from flatwm.envs import make
 from flatwm.train import checkpoint
 from flatwm.train.allocator import keep_freed_memory
-from flatwm.train.loop import write_run_files
+from flatwm.train.loop import Trainer, write_run_files
 from flatwm.train.seeding import set_seed
+from flatwm.train.stream import StreamTrainer
 from flatwm.train.video import check_can_record
 
 
@@ -40,6 +42,17 @@ def setup(cfg: Any) -> tuple[Any, Any, torch.device]:
     return env, agent_module(cfg.agent).make_agent(cfg, env, device), device
 
 
+# an agent module's LOOP -> the trainer that runs it
+LOOPS: dict[str, type] = {"episodes": Trainer, "stream": StreamTrainer}
+
+
+def trainer_for(module: ModuleType) -> type:
+    loop = getattr(module, "LOOP", None)
+    if loop not in LOOPS:
+        raise ValueError(f"agent module {module.__name__} declares LOOP={loop!r}; loops: {', '.join(LOOPS)}")
+    return LOOPS[loop]
+
+
 def default_run_dir(cfg: Any) -> Path:
     return Path("runs") / cfg.agent / cfg.task / str(cfg.seed) / cfg.exp_name
 
@@ -65,7 +78,7 @@ def train(cfg: Any) -> Path:
         module = agent_module(cfg.agent)
         if not cfg.resume:
             write_run_files(run_dir, cfg, device, {"description": module.describe(cfg, env, agent)})
-        trainer = module.make_trainer(cfg, env, agent, run_dir, device)
+        trainer = trainer_for(module)(cfg, env, agent, run_dir, device)
         if cfg.resume:
             trainer.restore()
         trainer.train()

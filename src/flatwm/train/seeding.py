@@ -1,10 +1,9 @@
-"""Seeds and random-number-generator state: for determinism, resumption and SAM's second pass."""
+"""Seeds and random-number-generator state: for determinism and resumption (SAM's replay of one
+pass's draws is :mod:`flatwm.rng`)."""
 
 from __future__ import annotations
 
 import random
-from collections.abc import Iterator
-from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -34,24 +33,3 @@ def set_global_rng_state(state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def torch_rng_snapshot(device: torch.device) -> tuple[torch.device, torch.Tensor]:
-    """The state of the torch generator that ops on ``device`` draw from."""
-    if device.type == "cuda":
-        return device, torch.cuda.get_rng_state(device)
-    return device, torch.get_rng_state()
-
-
-@contextmanager
-def replayed(snapshot: tuple[torch.device, torch.Tensor]) -> Iterator[None]:
-    """Run the body with the generator rewound to ``snapshot`` (dropout masks, noise, choices are
-    drawn again identically); afterwards the generator continues from where it was."""
-    device, state = snapshot
-    devices = [device] if device.type == "cuda" else []
-    with torch.random.fork_rng(devices=devices):
-        if device.type == "cuda":
-            torch.cuda.set_rng_state(state, device)
-        else:
-            torch.set_rng_state(state)
-        yield

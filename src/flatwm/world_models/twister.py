@@ -20,7 +20,7 @@ from torch import Tensor, nn
 
 from flatwm.nn.transformer import CausalTransformer, KVCache
 from flatwm.nn.twohot import TwoHot
-from flatwm.train.seeding import torch_rng_snapshot
+from flatwm.rng import rng_snapshot
 
 COMPONENTS = ("encoder", "decoder", "dynamics", "reward", "cont", "cpc")
 SCALES = {"image": 1.0, "kl_dynamics": 0.5, "kl_representation": 0.1, "reward": 1.0, "cont": 1.0, "cpc": 1.0}
@@ -359,7 +359,7 @@ class TwisterWorldModel(nn.Module):
         images = obs.float() / 255.0 - 0.5
         post_logp = self.encoder(images)
         z = straight_through_sample(post_logp).flatten(-2)
-        observe_rng = torch_rng_snapshot(obs.device)  # a SAM pass on the TSSM alone replays its dropout
+        observe_rng = rng_snapshot(obs.device)  # a SAM pass on the TSSM alone replays its dropout
         h, prior_logp, cache = self.dynamics.observe(z, actions, is_first)
         feat = self.feat(z, h)
         terms: dict[str, Tensor] = {}
