@@ -12,11 +12,13 @@ from torch import Tensor
 
 from flatwm.agents.tdmpc2 import SAM_TARGETS, TDMPC2Agent, TDMPC2Config
 from flatwm.config import build
+from flatwm.rng import replayed, rng_snapshot
 
 OBS, ACT, H, B = 5, 2, 3, 8
+CPU = torch.device("cpu")
 
 
-def tiny_agent(episodic: bool = False, **overrides) -> TDMPC2Agent:
+def tiny_agent(episodic: bool = False, device: torch.device = CPU, **overrides) -> TDMPC2Agent:
     cfg = build(
         TDMPC2Config,
         {
@@ -33,7 +35,7 @@ def tiny_agent(episodic: bool = False, **overrides) -> TDMPC2Agent:
         },
     )
     torch.manual_seed(0)
-    agent = TDMPC2Agent(cfg, OBS, ACT, 500, episodic=episodic, device=torch.device("cpu"))
+    agent = TDMPC2Agent(cfg, OBS, ACT, 500, episodic=episodic, device=device)
     agent.model.double()
     agent.scale.value = agent.scale.value.double()
     with torch.no_grad():  # non-zero output layers, so every loss has gradients everywhere
@@ -43,14 +45,15 @@ def tiny_agent(episodic: bool = False, **overrides) -> TDMPC2Agent:
     return agent
 
 
-def make_batch(seed: int = 1) -> dict[str, Tensor]:
+def make_batch(seed: int = 1, device: torch.device = CPU) -> dict[str, Tensor]:
     g = torch.Generator().manual_seed(seed)
-    return {
+    batch = {
         "obs": torch.randn(H + 1, B, OBS, generator=g, dtype=torch.float64),
         "action": torch.rand(H, B, ACT, generator=g, dtype=torch.float64) * 2 - 1,
         "reward": torch.rand(H, B, 1, generator=g, dtype=torch.float64) * 4 - 2,
         "terminated": (torch.rand(H, B, 1, generator=g) < 0.2).double(),
     }
+    return {k: v.to(device) for k, v in batch.items()}
 
 
 def params(agent: TDMPC2Agent) -> dict[str, Tensor]:
@@ -172,6 +175,30 @@ def test_sam_gradients_match_naive_in_place_implementation(target: str, mode: st
             assert torch.equal(ours[k], plain[k]), f"{k} must keep its plain gradient"
         elif k.startswith(touched):
             assert (ours[k] - plain[k]).abs().max() > 1e-9, f"{k} must feel SAM"
+
+
+def test_sam_passes_replay_every_generator_on_a_device_with_its_own(replay_device: torch.device) -> None:
+    # on a GPU the dropout masks come from the device's generator and the pair of target Q-heads
+    # from the CPU's: the second pass must see both again (8 heads: 28 pairs to tell apart)
+    agent = tiny_agent(True, replay_device, num_q=8)
+    batch = make_batch(device=replay_device)
+    agent.model.train()
+    start = rng_snapshot(replay_device)
+    first, _ = agent._model_losses(batch, None)
+    end = rng_snapshot(replay_device)
+    with replayed(start):  # what sam.mode=full recomputes, here at w + 0
+        again, _ = agent._model_losses(batch, agent._params(("encoder", "dynamics", "Qs")))
+        end_again = rng_snapshot(replay_device)
+    assert all(torch.equal(first[k], again[k]) for k in first)
+    assert torch.equal(end.cpu, end_again.cpu)
+    assert end.on_device is None or torch.equal(end.on_device, end_again.on_device)
+    # the whole SAM step in full mode: as the in-place implementation, whose passes are seeded alike
+    rho = 0.05
+    agent = tiny_agent(True, replay_device, num_q=8, **{"sam.rho": rho, "sam.mode": "full"})
+    ours, _ = objective_grads(agent, batch)
+    naive = naive_sam_grads(agent, batch, rho, full=True)
+    for k in ours:
+        assert (ours[k] - naive[k]).abs().max() <= 1e-10, k
 
 
 def run_update(agent: TDMPC2Agent, batch: dict[str, Tensor]) -> dict[str, Tensor]:

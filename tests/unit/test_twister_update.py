@@ -14,6 +14,7 @@ from flatwm.config import build
 from flatwm.rng import replayed, rng_snapshot
 from flatwm.world_models.twister import COMPONENTS
 
+CPU = torch.device("cpu")
 SMALL = {
     "preset": "tiny",
     "batch_size": 3,
@@ -30,9 +31,9 @@ SMALL = {
 }
 
 
-def agent(**overrides: object) -> TwisterAgent:
+def agent(device: torch.device = CPU, **overrides: object) -> TwisterAgent:
     torch.manual_seed(0)
-    return TwisterAgent(build(TwisterConfig, {**SMALL, **overrides}), (3, 64, 64), 4, torch.device("cpu"))
+    return TwisterAgent(build(TwisterConfig, {**SMALL, **overrides}), (3, 64, 64), 4, device)
 
 
 def batch(seed: int = 0) -> dict[str, torch.Tensor]:
@@ -59,6 +60,22 @@ def test_replaying_the_generator_reproduces_the_first_pass_exactly() -> None:
     # without the replay the samples, dropout masks and crops differ, and so do the losses
     fresh, _ = a._wm_losses(b, params)
     assert not torch.equal(fresh["cpc"], first["cpc"])
+
+
+def test_the_replay_covers_the_cpu_drawn_crops_on_a_device_with_its_own_generator(replay_device: torch.device) -> None:
+    # on a GPU the crop boxes come from the CPU generator, the samples and dropout from the device's
+    a = agent(replay_device)
+    b = {k: v.to(replay_device) for k, v in batch().items()}
+    a.model.train()
+    start = rng_snapshot(a.device)
+    first, _ = a._wm_losses(b, None)
+    end = rng_snapshot(a.device)
+    with replayed(start):
+        again, _ = a._wm_losses(b, a._params(COMPONENTS))
+        end_again = rng_snapshot(a.device)
+    assert all(torch.equal(first[k], again[k]) for k in first)
+    assert torch.equal(end.cpu, end_again.cpu)
+    assert end.on_device is None or torch.equal(end.on_device, end_again.on_device)
 
 
 def grads_after_objective(target: str, rho: float) -> dict[str, torch.Tensor]:
