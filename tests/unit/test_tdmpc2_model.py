@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from flatwm.agents.tdmpc2 import TDMPC2Config, discount_for, paper_rho
+from flatwm.agents.tdmpc2 import RunningScale, TDMPC2Config, discount_for, paper_rho
 from flatwm.buffers import EpisodeBuffer
 from flatwm.config import ConfigError, build
 from flatwm.nn import SimNorm, TwoHot, symexp, symlog
@@ -104,6 +104,24 @@ def test_discount_and_paper_radius() -> None:
     assert paper_rho("dmc/dog-run") == 2.5e-5
     assert paper_rho("humanoidbench/h1hand-sit_simple-v0") == 5e-3
     assert paper_rho("humanoidbench/h1hand-walk-v0") == 1.25e-3
+
+
+@pytest.mark.parametrize("default", [torch.float32, torch.float64])
+def test_running_scale_in_any_default_dtype_keeps_the_input_precision(default: torch.dtype) -> None:
+    # 21 values 2k apart around 1e8: the 5th and 95th percentiles are the 2nd and 20th, 36 apart
+    # (float32 cannot tell 1e8 from 1e8 + 2)
+    values = 1e8 + 2 * torch.randperm(21, generator=torch.Generator().manual_seed(0)).double()
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(default)
+    try:
+        scale = RunningScale(0.5, torch.device("cpu"))
+        scale.update(values.reshape(21, 1))
+        assert scale.value.dtype == default and float(scale.value) == (1 + 36) / 2
+        half = RunningScale(1.0, torch.device("cpu"))
+        half.update(torch.arange(21.0).to(torch.bfloat16))  # computed in float32: quantile takes no half type
+        assert float(half.value) == 18.0
+    finally:
+        torch.set_default_dtype(previous)
 
 
 def episode(length: int, start: float, obs_dim: int = 2, act_dim: int = 1) -> dict[str, torch.Tensor]:

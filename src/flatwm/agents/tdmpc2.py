@@ -135,7 +135,10 @@ class RunningScale:
         self.value = torch.ones((), device=device)
 
     def update(self, x: Tensor) -> None:
-        q = torch.quantile(x.detach().flatten().float(), torch.tensor([0.05, 0.95], device=x.device))
+        x = x.detach().flatten()
+        if x.dtype not in (torch.float32, torch.float64):  # quantile takes neither half type
+            x = x.float()
+        q = torch.quantile(x, x.new_tensor([0.05, 0.95]))
         self.value = torch.lerp(self.value, (q[1] - q[0]).clamp(min=1.0).to(self.value), self.tau)
 
     def __call__(self, x: Tensor) -> Tensor:
