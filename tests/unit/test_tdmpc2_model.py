@@ -10,7 +10,7 @@ import torch
 
 from flatwm.agents.tdmpc2 import RunningScale, TDMPC2Config, discount_for, paper_rho
 from flatwm.buffers import EpisodeBuffer
-from flatwm.config import ConfigError, build
+from flatwm.config import ConfigError, build, help_lines
 from flatwm.nn import SimNorm, TwoHot, symexp, symlog
 from flatwm.planners.mppi import MPPIConfig, plan
 from flatwm.world_models.tdmpc2 import MODEL_SIZES, TDMPC2WorldModel, WorldModelDims
@@ -104,6 +104,29 @@ def test_discount_and_paper_radius() -> None:
     assert paper_rho("dmc/dog-run") == 2.5e-5
     assert paper_rho("humanoidbench/h1hand-sit_simple-v0") == 5e-3
     assert paper_rho("humanoidbench/h1hand-walk-v0") == 1.25e-3
+
+
+@pytest.mark.parametrize(
+    "overrides,rho,buffer",
+    [
+        ({"task": "gym/h1hand-walk-v0", "env_import": "humanoid_bench"}, 1.25e-3, 3_000_000),
+        ({"task": "gym/h1-sit_hard-v0"}, 5e-3, 3_000_000),
+        ({"task": "gym/h1hand-sit_simple-v0", "suite": "auto"}, 5e-3, 3_000_000),
+        ({"task": "gym/Pendulum-v1"}, 2.5e-5, 1_000_000),
+        ({"task": "gym/MyHumanoid-v0", "suite": "humanoidbench"}, 1.25e-3, 3_000_000),
+        ({"task": "humanoidbench/h1hand-walk", "suite": "dmc"}, 2.5e-5, 1_000_000),
+        ({"task": "gym/h1hand-walk-v0", "sam.rho": 1e-4, "buffer_size": 500}, 1e-4, 500),  # given values win
+    ],
+)
+def test_suite_settings_follow_the_suite_key_or_the_task_id(overrides: dict, rho: float, buffer: int) -> None:
+    cfg = build(TDMPC2Config, overrides)
+    assert (cfg.sam.rho, cfg.buffer_size) == (rho, buffer)
+
+
+def test_a_bad_suite_is_refused_and_the_key_is_in_the_help() -> None:
+    with pytest.raises(ConfigError, match=r"suite must be one of \['auto', 'dmc', 'humanoidbench'\], got 'humanoid'"):
+        build(TDMPC2Config, {"suite": "humanoid"})
+    assert any(line.startswith("  suite (str, default 'auto'): ") for line in help_lines(TDMPC2Config))
 
 
 @pytest.mark.parametrize("default", [torch.float32, torch.float64])

@@ -33,16 +33,32 @@ SAM_TARGETS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "reward_value": (("reward", "Qs"), ("reward", "value")),
     "policy": (("pi",), ("policy",)),
 }
-# the paper's radius per suite (Table 4); suites it did not run use the DMC radius
+# the paper's radius per suite (Table 4); suites it did not run use the DMC settings
 PAPER_RHO = {"dmc": 2.5e-5, "humanoidbench": 1.25e-3, "humanoidbench-sit": 5.0e-3}
+BUFFER_SIZE = {"dmc": 1_000_000, "humanoidbench": 3_000_000}  # the official baselines' replay
+SUITES = ("auto", "dmc", "humanoidbench")
+# the official HumanoidBench's Gymnasium ids: <robot>-<task>-v0
+HUMANOIDBENCH_GYM_ID = re.compile(r"(h1|h1hand|h1simplehand|h1strong|h1touch|g1)-\w+-v\d+")
 DIM_KEYS = ("enc_dim", "mlp_dim", "latent_dim", "num_enc_layers", "num_q")
 
 
-def paper_rho(task: str) -> float:
-    suite, _, name = task.partition("/")
-    if suite == "humanoidbench" and re.search(r"sit[_-](simple|hard)", name):
+def task_suite(task: str, suite: str = "auto") -> str:
+    """The suite whose paper settings ``task`` takes: ``suite`` itself unless it is ``auto``, then
+    humanoidbench for ``humanoidbench/`` tasks and the official package's ids (``gym/h1hand-walk-v0``),
+    else dmc."""
+    if suite != "auto":
+        return choose("suite", suite, SUITES[1:])
+    prefix, _, name = task.partition("/")
+    if prefix == "humanoidbench" or (prefix == "gym" and HUMANOIDBENCH_GYM_ID.fullmatch(name)):
+        return "humanoidbench"
+    return "dmc"
+
+
+def paper_rho(task: str, suite: str = "auto") -> float:
+    suite = task_suite(task, suite)
+    if suite == "humanoidbench" and re.search(r"sit[_-](simple|hard)", task):
         return PAPER_RHO["humanoidbench-sit"]
-    return PAPER_RHO.get(suite, PAPER_RHO["dmc"])
+    return PAPER_RHO[suite]
 
 
 @dataclass
@@ -61,6 +77,11 @@ class TDMPC2Config(RunConfig):
     discount_denom: float = option(5.0, "discount = (L/denom - 1) / (L/denom) for episode length L")
     discount_min: float = option(0.95, "lower clip of the discount")
     discount_max: float = option(0.995, "upper clip of the discount")
+    suite: str = option(
+        "auto",
+        "whose paper settings (SAM radius, replay size) the task takes: dmc, humanoidbench, or auto "
+        "(humanoidbench for humanoidbench/ tasks and HumanoidBench's gym ids such as gym/h1hand-walk-v0; else dmc)",
+    )
     buffer_size: int = option(
         -1, "replay capacity in steps (min with steps); -1: the suite's (HumanoidBench's baseline: 3M; else 1M)"
     )
@@ -105,10 +126,11 @@ class TDMPC2Config(RunConfig):
                 setattr(self, key, MODEL_SIZES[self.model_size][key])
         choose("sam.target", self.sam.target, list(SAM_TARGETS))
         choose("episodic", str(self.episodic).lower(), ["auto", "true", "false"])
+        choose("suite", self.suite, SUITES)
         if self.sam.rho < 0:
-            self.sam.rho = paper_rho(self.task)
+            self.sam.rho = paper_rho(self.task, self.suite)
         if self.buffer_size == -1:
-            self.buffer_size = 3_000_000 if self.task.startswith("humanoidbench/") else 1_000_000
+            self.buffer_size = BUFFER_SIZE[task_suite(self.task, self.suite)]
         elif self.buffer_size < 1:
             raise ConfigError(f"buffer_size must be >= 1 or -1 (the suite's), got {self.buffer_size!r}")
         if self.latent_dim % self.simnorm_dim:
