@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import math
+from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +17,8 @@ from flatwm.config import ConfigError, build, help_lines
 from flatwm.nn import SimNorm, TwoHot, symexp, symlog
 from flatwm.planners.mppi import MPPIConfig, plan
 from flatwm.world_models.tdmpc2 import MODEL_SIZES, TDMPC2WorldModel, WorldModelDims
+
+DATA = Path(__file__).resolve().parents[1] / "data"
 
 # Learnable parameters of the official implementation (target Q-heads not counted).
 OFFICIAL = {
@@ -172,19 +177,79 @@ def test_buffer_samples_consecutive_windows_within_one_episode() -> None:
     assert len(starts) == 8 + 18  # every window gets drawn
 
 
-def test_buffer_drops_oldest_episodes_beyond_capacity_and_round_trips() -> None:
+def test_buffer_keeps_the_newest_entries_as_the_official_ring_and_round_trips() -> None:
     buf = EpisodeBuffer(capacity=25, horizon=3, batch_size=64)
     for i in range(4):
         buf.add(episode(10, 100.0 * i))
-    assert len(buf) == 22 and buf.num_episodes == 4 and buf.transitions == 20  # two episodes of 11 entries remain
+    # the newest 25 entries: two episodes of 11 and the last 3 entries of the second one, too
+    # short for a window of 4, so never drawn
+    assert len(buf) == 25 and buf.num_episodes == 4 and buf.transitions == 23
     starts = set(buf.sample(np.random.default_rng(1))["obs"][0, :, 0].tolist())
     assert min(starts) >= 200
     clone = EpisodeBuffer(capacity=25, horizon=3, batch_size=64)
     clone.load_state_dict(buf.state_dict())
+    assert (len(clone), clone.transitions) == (25, 23)
     a, b = buf.sample(np.random.default_rng(5)), clone.sample(np.random.default_rng(5))
     assert all(torch.equal(a[k], b[k]) for k in a)
-    with pytest.raises(ValueError, match="shorter than one window"):
-        buf.add(episode(2, 0.0))
+    # a tail a window long is drawn like any episode: one of three here
+    buf = EpisodeBuffer(capacity=30, horizon=3, batch_size=3000)
+    for i in range(4):
+        buf.add(episode(10, 100.0 * i))
+    first = buf.sample(np.random.default_rng(2))["obs"][0, :, 0]
+    tail = first[first < 200]
+    assert set(tail.tolist()) == {103.0, 104.0, 105.0, 106.0, 107.0}  # obs 103..110 remain: 5 windows
+    assert abs(len(tail) / 3000 - 1 / 3) < 0.03
+    # an episode longer than the whole buffer keeps its newest entries
+    buf.add(episode(40, 1000.0))
+    assert len(buf) == 30 and buf.transitions == 30 and buf.sample(np.random.default_rng(0))["obs"].min() >= 1011
+
+
+def test_buffer_draws_an_episode_uniformly_then_a_start_within_it() -> None:
+    # the official SliceSampler: episodes of 20 and 1000 steps are drawn half of the time each
+    # (uniformly over all windows the short one would get 17 of 1014 windows: 1.7%)
+    buf = EpisodeBuffer(capacity=10_000, horizon=3, batch_size=4000)
+    buf.add(episode(20, 0.0))
+    buf.add(episode(1000, 10_000.0))
+    first = np.concatenate([buf.sample(np.random.default_rng(s))["obs"][0, :, 0].numpy() for s in range(3)])
+    short = first[first < 10_000]
+    assert abs(len(short) / len(first) - 0.5) < 0.02
+    counts = np.bincount(short.astype(int), minlength=18)
+    assert len(counts) == 18 and counts.min() > 0.7 * len(short) / 18 and counts.max() < 1.3 * len(short) / 18
+    long = first[first >= 10_000] - 10_000
+    assert long.min() == 0 and long.max() == 997  # every start of the long one, uniform in [0, 997]
+    assert abs(long.mean() - 997 / 2) < 10
+
+
+def test_buffer_draws_the_windows_the_official_torchrl_replay_draws() -> None:
+    # golden counts from torchrl's SliceSampler configured as the official buffer (tests/data/
+    # torchrl_slice_sampler.py): unequal episodes, one shorter than a window, the oldest overwritten
+    golden = json.loads((DATA / "torchrl_slice_sampler.json").read_text())
+    buf = EpisodeBuffer(golden["capacity"], golden["horizon"], batch_size=4096)
+    for i, n in enumerate(golden["episode_entries"]):
+        buf.add(episode(n - 1, 1000.0 * i))  # obs = 1000 x episode + offset
+    starts = np.concatenate([buf.sample(np.random.default_rng(s))["obs"][0, :, 0].numpy() for s in range(8)]).astype(
+        int
+    )
+    ours = Counter(f"{x // 1000}:{x % 1000}" for x in starts.tolist())
+    official = golden["counts"]
+    assert set(ours) == set(official)  # the same windows: the overwritten start and the short episode never
+    n_ours, n_official = len(starts), golden["draws"]
+    for key, count in official.items():  # each window as often, within 5 standard deviations
+        p = (ours[key] + count) / (n_ours + n_official)
+        sd = math.sqrt(p * (1 - p) * (1 / n_ours + 1 / n_official))
+        assert abs(ours[key] / n_ours - count / n_official) < 5 * sd, key
+
+
+def test_buffer_keeps_episodes_shorter_than_a_window_but_never_draws_them() -> None:
+    buf = EpisodeBuffer(capacity=100, horizon=3, batch_size=64)
+    buf.add(episode(2, 500.0))  # 3 entries: no window of 4
+    assert len(buf) == 3 and buf.transitions == 2
+    with pytest.raises(RuntimeError, match=r"no stored episode is one window \(horizon \+ 1 = 4 entries\) long"):
+        buf.sample(np.random.default_rng(0))
+    buf.add(episode(5, 0.0))
+    assert buf.sample(np.random.default_rng(0))["obs"].max() < 500
+    with pytest.raises(ValueError, match="at least its reset entry"):
+        buf.add({k: v[:0] for k, v in episode(3, 0.0).items()})
 
 
 def test_config_presets_overrides_and_errors() -> None:

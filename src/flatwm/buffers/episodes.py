@@ -1,10 +1,14 @@
-"""Replay of whole episodes, sampled as windows of consecutive steps.
+"""Replay of whole episodes, sampled as the official TD-MPC2 samples it (torchrl's SliceSampler).
 
 An episode of T transitions is stored as T + 1 entries: the reset observation (with NaN action
 and reward) and then each (observation, action that led to it, reward, terminated). A sample is
-``batch_size`` windows of ``horizon + 1`` consecutive entries from one episode each, drawn
-uniformly over all such windows; it is returned time-major as TD-MPC2 trains on it.
-When the stored entries exceed ``capacity``, the oldest episodes are dropped whole.
+``batch_size`` windows of ``horizon + 1`` consecutive entries, each from an episode drawn
+uniformly among the stored episodes at least one window long, starting uniformly within it:
+a short episode is drawn as often as a long one. It is returned time-major as TD-MPC2 trains on
+it. Episodes come in whole, once they end: the one being collected is never drawn.
+The buffer holds the newest ``capacity`` entries, as the official ring of steps does: the oldest
+episode loses its first entries, and its tail is drawn as an episode of its own while it is a
+window long. Episodes shorter than a window take capacity but are never drawn.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ class EpisodeBuffer:
         self.capacity, self.horizon, self.batch_size = capacity, horizon, batch_size
         self._episodes: deque[dict[str, Tensor]] = deque()
         self._entries = 0
+        self._head_cut = False  # whether the oldest episode has lost its first entries (its reset among them)
         self.num_episodes = 0  # ever added
 
     def __len__(self) -> int:
@@ -34,8 +39,8 @@ class EpisodeBuffer:
 
     @property
     def transitions(self) -> int:
-        """Transitions stored now (each stored episode's entries less its reset entry)."""
-        return self._entries - len(self._episodes)
+        """Transitions stored now (the entries less the reset entries still stored)."""
+        return self._entries - len(self._episodes) + int(self._head_cut)
 
     def add(self, episode: dict[str, Tensor]) -> None:
         missing = [k for k in KEYS if k not in episode]
@@ -44,24 +49,37 @@ class EpisodeBuffer:
         length = episode["obs"].shape[0]
         if any(episode[k].shape[0] != length for k in KEYS):
             raise ValueError(f"episode fields differ in length: { {k: episode[k].shape[0] for k in KEYS} }")
-        if length < self.horizon + 1:
-            raise ValueError(f"an episode of {length} entries is shorter than one window ({self.horizon + 1})")
+        if length < 1:
+            raise ValueError("an episode needs at least its reset entry, got 0 entries")
         self._episodes.append({k: episode[k].detach().cpu() for k in KEYS})
         self._entries += length
         self.num_episodes += 1
-        while self._entries > self.capacity and len(self._episodes) > 1:
-            self._entries -= self._episodes.popleft()["obs"].shape[0]
+        excess = self._entries - self.capacity
+        while excess > 0:  # overwrite the oldest entries
+            oldest = self._episodes[0]
+            cut = min(excess, oldest["obs"].shape[0])
+            if cut == oldest["obs"].shape[0]:
+                self._episodes.popleft()
+                self._head_cut = False
+            else:  # a copy, so the dropped entries are freed
+                self._episodes[0] = {k: v[cut:].clone() for k, v in oldest.items()}
+                self._head_cut = True
+            self._entries -= cut
+            excess -= cut
 
     def sample(self, generator: np.random.Generator) -> dict[str, Tensor]:
         """``obs`` (H+1, B, O); ``action`` (H, B, A), ``reward`` and ``terminated`` (H, B, 1)."""
         if not self._episodes:
             raise RuntimeError("cannot sample from an empty replay buffer")
-        windows = np.array([ep["obs"].shape[0] - self.horizon for ep in self._episodes])
-        ends = np.cumsum(windows)
-        flat = generator.integers(0, ends[-1], size=self.batch_size)
-        which = np.searchsorted(ends, flat, side="right")
-        starts = flat - (ends[which] - windows[which])
         span = self.horizon + 1
+        lengths = np.array([ep["obs"].shape[0] for ep in self._episodes])
+        drawable = np.flatnonzero(lengths >= span)
+        if not drawable.size:
+            raise RuntimeError(
+                f"no stored episode is one window (horizon + 1 = {span} entries) long; the longest has {lengths.max()}"
+            )
+        which = drawable[generator.integers(0, drawable.size, size=self.batch_size)]
+        starts = generator.integers(0, lengths[which] - span + 1)
         out = {k: torch.stack([self._episodes[e][k][s : s + span] for e, s in zip(which, starts)], 1) for k in KEYS}
         return {
             "obs": out["obs"],
@@ -71,9 +89,15 @@ class EpisodeBuffer:
         }
 
     def state_dict(self) -> dict[str, Any]:
-        return {"episodes": list(self._episodes), "num_episodes": self.num_episodes, "capacity": self.capacity}
+        return {
+            "episodes": list(self._episodes),
+            "num_episodes": self.num_episodes,
+            "capacity": self.capacity,
+            "head_cut": self._head_cut,
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self._episodes = deque(state["episodes"])
         self._entries = sum(ep["obs"].shape[0] for ep in self._episodes)
         self.num_episodes = int(state["num_episodes"])
+        self._head_cut = bool(state.get("head_cut", False))  # checkpoints before the ring kept whole episodes
