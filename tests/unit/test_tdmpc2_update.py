@@ -177,6 +177,40 @@ def test_sam_gradients_match_naive_in_place_implementation(target: str, mode: st
             assert (ours[k] - plain[k]).abs().max() > 1e-9, f"{k} must feel SAM"
 
 
+@pytest.mark.parametrize("episodic", [False, True])
+@pytest.mark.parametrize("mode", ["term", "full"])
+def test_sam_on_the_world_model_is_standard_sam_on_the_official_loss(mode: str, episodic: bool) -> None:
+    # the oracle: plain autograd on the loop-by-loop official loss, every world-model weight moved
+    # in place by e = rho g / ||g|| (g its gradient), the gradient taken there, the weights restored
+    rho = 0.05
+    agent = tiny_agent(episodic, **{"sam.rho": rho, "sam.target": "world_model", "sam.mode": mode})
+    batch = make_batch()
+    before = {k: p.detach().clone() for k, p in agent.model.named_parameters()}
+    ours, stats = objective_grads(agent, batch)
+    assert all(torch.equal(p, before[k]) for k, p in agent.model.named_parameters()), "live weights were written"
+    ps = params(agent)
+    agent.model.train()
+    torch.manual_seed(123)
+    g = grads_of(official_total_loss(agent, batch), ps)
+    norm = math.sqrt(sum(float((x**2).sum()) for x in g.values()))
+    with torch.no_grad():
+        for k, p in ps.items():
+            p.add_(rho * g[k] / (norm + 1e-12))
+    torch.manual_seed(123)
+    reference = grads_of(official_total_loss(agent, batch), ps)
+    with torch.no_grad():
+        for k, p in ps.items():
+            p.copy_(before[k])
+    for k in ours:
+        assert (ours[k] - reference[k]).abs().max() <= 1e-10, k
+    assert math.isclose(stats["sam/perturbation_norm"], rho, rel_tol=1e-9)
+    # every world-model component feels it, the termination head where the task has one
+    plain, _ = objective_grads(tiny_agent(episodic, **{"sam.rho": 0.0}), batch)
+    components = {k.split(".")[0] for k in ours if (ours[k] - plain[k]).abs().max() > 1e-9}
+    expected = {"encoder", "dynamics", "reward_head", "Qs"} | ({"termination_head"} if episodic else set())
+    assert components == expected
+
+
 def test_sam_passes_replay_every_generator_on_a_device_with_its_own(replay_device: torch.device) -> None:
     # on a GPU the dropout masks come from the device's generator and the pair of target Q-heads
     # from the CPU's: the second pass must see both again (8 heads: 28 pairs to tell apart)

@@ -5,7 +5,8 @@ observation; consistency (dynamics), reward, value and termination losses with c
 20 / 0.1 / 0.1 / 1 and rho^t weights; TD targets from the min of two random target Q-heads; one
 Adam step on the world model (encoder at 0.3x lr, grad-norm clip 20); then a separate policy
 step on the detached latents; then the EMA of the Q-heads. SAM (``sam.*``) changes only what
-its ``target`` names: by default the dynamics weights and the consistency loss.
+its ``target`` names: by default the dynamics weights and the consistency loss; ``world_model``
+perturbs every world-model weight along the whole world-model loss and takes its gradient there.
 """
 
 from __future__ import annotations
@@ -26,12 +27,17 @@ from flatwm.planners.mppi import MPPIConfig, plan, two_heads
 from flatwm.rng import replayed, rng_snapshot
 from flatwm.world_models.tdmpc2 import MODEL_SIZES, TDMPC2WorldModel, WorldModelDims
 
-# sam.target -> (world-model components perturbed, loss terms sharpened); the paper's Table 7
+# sam.target -> (world-model components perturbed, loss terms sharpened); the paper's Table 7,
+# and world_model: standard SAM on the whole world-model loss (termination where the task has it)
 SAM_TARGETS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "dynamics": (("dynamics",), ("consistency",)),
     "dynamics+encoder": (("encoder", "dynamics"), ("consistency",)),
     "reward_value": (("reward", "Qs"), ("reward", "value")),
     "policy": (("pi",), ("policy",)),
+    "world_model": (
+        ("encoder", "dynamics", "reward", "termination", "Qs"),
+        ("consistency", "reward", "value", "termination"),
+    ),
 }
 # the paper's radius per suite (Table 4); suites it did not run use the DMC settings
 PAPER_RHO = {"dmc": 2.5e-5, "humanoidbench": 1.25e-3, "humanoidbench-sit": 5.0e-3}
@@ -355,6 +361,9 @@ class TDMPC2Agent:
         loss terms at ``w``, the first pass's intermediates, and SAM's statistics."""
         sam = self.cfg.sam
         components, target_terms = SAM_TARGETS[sam.target]
+        if self.model.termination_head is None:  # a task without terminations has neither
+            components = tuple(c for c in components if c != "termination")
+            target_terms = tuple(t for t in target_terms if t != "termination")
         start_rng = rng_snapshot(self.device)
         terms, cache = self._model_losses(batch, None)
         scales = self._scales(terms)
@@ -365,6 +374,8 @@ class TDMPC2Agent:
             with replayed(start_rng):  # the same draws as the first pass: targets' noise, dropout
                 return self._model_losses(batch, flat)[0]
 
+        # every term is sharpened on world_model: its second pass is the whole loss
+        again = recompute_all if sam.target == "world_model" else self._reevaluate_terms(batch, cache)
         total, stats = sam_loss(
             sam,
             self.updates,
@@ -372,7 +383,7 @@ class TDMPC2Agent:
             scales,
             target_terms,
             self._params(components),
-            self._reevaluate_terms(batch, cache),
+            again,
             recompute_all,
         )
         return total, terms, cache, stats
