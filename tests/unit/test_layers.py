@@ -4,8 +4,15 @@ from __future__ import annotations
 
 import ast
 from pathlib import Path
+from types import ModuleType
+
+import pytest
 
 import flatwm
+from flatwm.agents import agent_module
+from flatwm.train.loop import Trainer
+from flatwm.train.run import trainer_for
+from flatwm.train.stream import StreamTrainer
 
 ROOT = Path(flatwm.__file__).parent
 
@@ -74,3 +81,11 @@ def test_agents_never_import_the_training_layer() -> None:
     assert {"flatwm.agents.tdmpc2", "flatwm.agents.twister", "flatwm.rng", "flatwm.optim.sam"} <= set(found)
     training = {name: via for name, via in found.items() if name == "flatwm.train" or name.startswith("flatwm.train.")}
     assert not training, f"agents reach the training layer: {training} (module: imported by)"
+
+
+def test_the_training_layer_builds_the_loop_an_agent_declares() -> None:
+    assert trainer_for(agent_module("tdmpc2")) is Trainer and trainer_for(agent_module("twister")) is StreamTrainer
+    odd = ModuleType("odd_agent")
+    odd.LOOP = "batches"  # type: ignore[attr-defined]
+    with pytest.raises(ValueError, match=r"odd_agent declares LOOP='batches'; loops: episodes, stream"):
+        trainer_for(odd)
