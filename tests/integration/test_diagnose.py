@@ -33,7 +33,9 @@ def test_diagnose_writes_the_sharpness_and_bound_of_a_run(tmp_path: Path) -> Non
     assert all(e[0] >= e[1] for e in r["hessian_top_eigenvalues"]) and r["lambda_max_mean"] > 0
     assert r["lambda_max_mean"] == pytest.approx(sum(e[0] for e in r["hessian_top_eigenvalues"]) / 2)
     b = r["bound"]
-    assert b["n"] == 500 and b["m_loss"]  # capacity min(buffer_size, steps) = 1000 keeps one episode >= b["l_hat"] > 0
+    # capacity min(buffer_size, steps) = 1000 entries, as the official ring: the second episode
+    # whole (501) and the last 499 of the first (all transitions, its reset overwritten)
+    assert b["n"] == 999 and b["m_loss"] >= b["l_hat"] > 0
     assert b["value_error_bound_without_omega"] == pytest.approx(
         b["gamma"] / (1 - b["gamma"]) ** 2 * (b["l_hat"] + b["r1"] + math.sqrt(b["m_loss"] / b["n"]))
     )
