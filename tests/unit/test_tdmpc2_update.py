@@ -12,11 +12,13 @@ from torch import Tensor
 
 from flatwm.agents.tdmpc2 import SAM_TARGETS, TDMPC2Agent, TDMPC2Config
 from flatwm.config import build
+from flatwm.rng import replayed, rng_snapshot
 
 OBS, ACT, H, B = 5, 2, 3, 8
+CPU = torch.device("cpu")
 
 
-def tiny_agent(episodic: bool = False, **overrides) -> TDMPC2Agent:
+def tiny_agent(episodic: bool = False, device: torch.device = CPU, **overrides) -> TDMPC2Agent:
     cfg = build(
         TDMPC2Config,
         {
@@ -33,7 +35,7 @@ def tiny_agent(episodic: bool = False, **overrides) -> TDMPC2Agent:
         },
     )
     torch.manual_seed(0)
-    agent = TDMPC2Agent(cfg, OBS, ACT, 500, episodic=episodic, device=torch.device("cpu"))
+    agent = TDMPC2Agent(cfg, OBS, ACT, 500, episodic=episodic, device=device)
     agent.model.double()
     agent.scale.value = agent.scale.value.double()
     with torch.no_grad():  # non-zero output layers, so every loss has gradients everywhere
@@ -43,14 +45,15 @@ def tiny_agent(episodic: bool = False, **overrides) -> TDMPC2Agent:
     return agent
 
 
-def make_batch(seed: int = 1) -> dict[str, Tensor]:
+def make_batch(seed: int = 1, device: torch.device = CPU) -> dict[str, Tensor]:
     g = torch.Generator().manual_seed(seed)
-    return {
+    batch = {
         "obs": torch.randn(H + 1, B, OBS, generator=g, dtype=torch.float64),
         "action": torch.rand(H, B, ACT, generator=g, dtype=torch.float64) * 2 - 1,
         "reward": torch.rand(H, B, 1, generator=g, dtype=torch.float64) * 4 - 2,
         "terminated": (torch.rand(H, B, 1, generator=g) < 0.2).double(),
     }
+    return {k: v.to(device) for k, v in batch.items()}
 
 
 def params(agent: TDMPC2Agent) -> dict[str, Tensor]:
@@ -172,6 +175,64 @@ def test_sam_gradients_match_naive_in_place_implementation(target: str, mode: st
             assert torch.equal(ours[k], plain[k]), f"{k} must keep its plain gradient"
         elif k.startswith(touched):
             assert (ours[k] - plain[k]).abs().max() > 1e-9, f"{k} must feel SAM"
+
+
+@pytest.mark.parametrize("episodic", [False, True])
+@pytest.mark.parametrize("mode", ["term", "full"])
+def test_sam_on_the_world_model_is_standard_sam_on_the_official_loss(mode: str, episodic: bool) -> None:
+    # the oracle: plain autograd on the loop-by-loop official loss, every world-model weight moved
+    # in place by e = rho g / ||g|| (g its gradient), the gradient taken there, the weights restored
+    rho = 0.05
+    agent = tiny_agent(episodic, **{"sam.rho": rho, "sam.target": "world_model", "sam.mode": mode})
+    batch = make_batch()
+    before = {k: p.detach().clone() for k, p in agent.model.named_parameters()}
+    ours, stats = objective_grads(agent, batch)
+    assert all(torch.equal(p, before[k]) for k, p in agent.model.named_parameters()), "live weights were written"
+    ps = params(agent)
+    agent.model.train()
+    torch.manual_seed(123)
+    g = grads_of(official_total_loss(agent, batch), ps)
+    norm = math.sqrt(sum(float((x**2).sum()) for x in g.values()))
+    with torch.no_grad():
+        for k, p in ps.items():
+            p.add_(rho * g[k] / (norm + 1e-12))
+    torch.manual_seed(123)
+    reference = grads_of(official_total_loss(agent, batch), ps)
+    with torch.no_grad():
+        for k, p in ps.items():
+            p.copy_(before[k])
+    for k in ours:
+        assert (ours[k] - reference[k]).abs().max() <= 1e-10, k
+    assert math.isclose(stats["sam/perturbation_norm"], rho, rel_tol=1e-9)
+    # every world-model component feels it, the termination head where the task has one
+    plain, _ = objective_grads(tiny_agent(episodic, **{"sam.rho": 0.0}), batch)
+    components = {k.split(".")[0] for k in ours if (ours[k] - plain[k]).abs().max() > 1e-9}
+    expected = {"encoder", "dynamics", "reward_head", "Qs"} | ({"termination_head"} if episodic else set())
+    assert components == expected
+
+
+def test_sam_passes_replay_every_generator_on_a_device_with_its_own(replay_device: torch.device) -> None:
+    # on a GPU the dropout masks come from the device's generator and the pair of target Q-heads
+    # from the CPU's: the second pass must see both again (8 heads: 28 pairs to tell apart)
+    agent = tiny_agent(True, replay_device, num_q=8)
+    batch = make_batch(device=replay_device)
+    agent.model.train()
+    start = rng_snapshot(replay_device)
+    first, _ = agent._model_losses(batch, None)
+    end = rng_snapshot(replay_device)
+    with replayed(start):  # what sam.mode=full recomputes, here at w + 0
+        again, _ = agent._model_losses(batch, agent._params(("encoder", "dynamics", "Qs")))
+        end_again = rng_snapshot(replay_device)
+    assert all(torch.equal(first[k], again[k]) for k in first)
+    assert torch.equal(end.cpu, end_again.cpu)
+    assert end.on_device is None or torch.equal(end.on_device, end_again.on_device)
+    # the whole SAM step in full mode: as the in-place implementation, whose passes are seeded alike
+    rho = 0.05
+    agent = tiny_agent(True, replay_device, num_q=8, **{"sam.rho": rho, "sam.mode": "full"})
+    ours, _ = objective_grads(agent, batch)
+    naive = naive_sam_grads(agent, batch, rho, full=True)
+    for k in ours:
+        assert (ours[k] - naive[k]).abs().max() <= 1e-10, k
 
 
 def run_update(agent: TDMPC2Agent, batch: dict[str, Tensor]) -> dict[str, Tensor]:

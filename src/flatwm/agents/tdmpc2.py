@@ -5,7 +5,8 @@ observation; consistency (dynamics), reward, value and termination losses with c
 20 / 0.1 / 0.1 / 1 and rho^t weights; TD targets from the min of two random target Q-heads; one
 Adam step on the world model (encoder at 0.3x lr, grad-norm clip 20); then a separate policy
 step on the detached latents; then the EMA of the Q-heads. SAM (``sam.*``) changes only what
-its ``target`` names: by default the dynamics weights and the consistency loss.
+its ``target`` names: by default the dynamics weights and the consistency loss; ``world_model``
+perturbs every world-model weight along the whole world-model loss and takes its gradient there.
 """
 
 from __future__ import annotations
@@ -23,26 +24,47 @@ from torch import Tensor
 from flatwm.config import ConfigError, RunConfig, choose, option
 from flatwm.optim import SAMConfig, sam_loss
 from flatwm.planners.mppi import MPPIConfig, plan, two_heads
-from flatwm.train.seeding import replayed, torch_rng_snapshot
+from flatwm.rng import replayed, rng_snapshot
 from flatwm.world_models.tdmpc2 import MODEL_SIZES, TDMPC2WorldModel, WorldModelDims
 
-# sam.target -> (world-model components perturbed, loss terms sharpened); the paper's Table 7
+# sam.target -> (world-model components perturbed, loss terms sharpened); the paper's Table 7,
+# and world_model: standard SAM on the whole world-model loss (termination where the task has it)
 SAM_TARGETS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "dynamics": (("dynamics",), ("consistency",)),
     "dynamics+encoder": (("encoder", "dynamics"), ("consistency",)),
     "reward_value": (("reward", "Qs"), ("reward", "value")),
     "policy": (("pi",), ("policy",)),
+    "world_model": (
+        ("encoder", "dynamics", "reward", "termination", "Qs"),
+        ("consistency", "reward", "value", "termination"),
+    ),
 }
-# the paper's radius per suite (Table 4); suites it did not run use the DMC radius
+# the paper's radius per suite (Table 4); suites it did not run use the DMC settings
 PAPER_RHO = {"dmc": 2.5e-5, "humanoidbench": 1.25e-3, "humanoidbench-sit": 5.0e-3}
+BUFFER_SIZE = {"dmc": 1_000_000, "humanoidbench": 3_000_000}  # the official baselines' replay
+SUITES = ("auto", "dmc", "humanoidbench")
+# the official HumanoidBench's Gymnasium ids: <robot>-<task>-v0
+HUMANOIDBENCH_GYM_ID = re.compile(r"(h1|h1hand|h1simplehand|h1strong|h1touch|g1)-\w+-v\d+")
 DIM_KEYS = ("enc_dim", "mlp_dim", "latent_dim", "num_enc_layers", "num_q")
 
 
-def paper_rho(task: str) -> float:
-    suite, _, name = task.partition("/")
-    if suite == "humanoidbench" and re.search(r"sit[_-](simple|hard)", name):
+def task_suite(task: str, suite: str = "auto") -> str:
+    """The suite whose paper settings ``task`` takes: ``suite`` itself unless it is ``auto``, then
+    humanoidbench for ``humanoidbench/`` tasks and the official package's ids (``gym/h1hand-walk-v0``),
+    else dmc."""
+    if suite != "auto":
+        return choose("suite", suite, SUITES[1:])
+    prefix, _, name = task.partition("/")
+    if prefix == "humanoidbench" or (prefix == "gym" and HUMANOIDBENCH_GYM_ID.fullmatch(name)):
+        return "humanoidbench"
+    return "dmc"
+
+
+def paper_rho(task: str, suite: str = "auto") -> float:
+    suite = task_suite(task, suite)
+    if suite == "humanoidbench" and re.search(r"sit[_-](simple|hard)", task):
         return PAPER_RHO["humanoidbench-sit"]
-    return PAPER_RHO.get(suite, PAPER_RHO["dmc"])
+    return PAPER_RHO[suite]
 
 
 @dataclass
@@ -61,6 +83,11 @@ class TDMPC2Config(RunConfig):
     discount_denom: float = option(5.0, "discount = (L/denom - 1) / (L/denom) for episode length L")
     discount_min: float = option(0.95, "lower clip of the discount")
     discount_max: float = option(0.995, "upper clip of the discount")
+    suite: str = option(
+        "auto",
+        "whose paper settings (SAM radius, replay size) the task takes: dmc, humanoidbench, or auto "
+        "(humanoidbench for humanoidbench/ tasks and HumanoidBench's gym ids such as gym/h1hand-walk-v0; else dmc)",
+    )
     buffer_size: int = option(
         -1, "replay capacity in steps (min with steps); -1: the suite's (HumanoidBench's baseline: 3M; else 1M)"
     )
@@ -108,10 +135,11 @@ class TDMPC2Config(RunConfig):
                 setattr(self, key, MODEL_SIZES[self.model_size][key])
         choose("sam.target", self.sam.target, list(SAM_TARGETS))
         choose("episodic", str(self.episodic).lower(), ["auto", "true", "false"])
+        choose("suite", self.suite, SUITES)
         if self.sam.rho < 0:
-            self.sam.rho = paper_rho(self.task)
+            self.sam.rho = paper_rho(self.task, self.suite)
         if self.buffer_size == -1:
-            self.buffer_size = 3_000_000 if self.task.startswith("humanoidbench/") else 1_000_000
+            self.buffer_size = BUFFER_SIZE[task_suite(self.task, self.suite)]
         elif self.buffer_size < 1:
             raise ConfigError(f"buffer_size must be >= 1 or -1 (the suite's), got {self.buffer_size!r}")
         if self.latent_dim % self.simnorm_dim:
@@ -138,7 +166,10 @@ class RunningScale:
         self.value = torch.ones((), device=device)
 
     def update(self, x: Tensor) -> None:
-        q = torch.quantile(x.detach().flatten().float(), torch.tensor([0.05, 0.95], device=x.device))
+        x = x.detach().flatten()
+        if x.dtype not in (torch.float32, torch.float64):  # quantile takes neither half type
+            x = x.float()
+        q = torch.quantile(x, x.new_tensor([0.05, 0.95]))
         self.value = torch.lerp(self.value, (q[1] - q[0]).clamp(min=1.0).to(self.value), self.tau)
 
     def __call__(self, x: Tensor) -> Tensor:
@@ -293,7 +324,7 @@ class TDMPC2Agent:
         next_z, td = self._targets(batch, p.get("encoder"))
         z0 = self.model.encode(batch["obs"][0], p.get("encoder"))
         consistency, zs = self._consistency(z0, batch, next_z, p.get("dynamics"))
-        heads_rng = torch_rng_snapshot(self.device)
+        heads_rng = rng_snapshot(self.device)
         terms = {"consistency": consistency, **self._head_losses(zs, batch, td, p)}
         return terms, {"z0": z0, "zs": zs, "next_z": next_z, "td": td, "heads_rng": heads_rng}
 
@@ -333,7 +364,10 @@ class TDMPC2Agent:
         loss terms at ``w``, the first pass's intermediates, and SAM's statistics."""
         sam = self.cfg.sam
         components, target_terms = SAM_TARGETS[sam.target]
-        start_rng = torch_rng_snapshot(self.device)
+        if self.model.termination_head is None:  # a task without terminations has neither
+            components = tuple(c for c in components if c != "termination")
+            target_terms = tuple(t for t in target_terms if t != "termination")
+        start_rng = rng_snapshot(self.device)
         terms, cache = self._model_losses(batch, None)
         scales = self._scales(terms)
         if sam.target == "policy":  # SAM acts in the policy step instead
@@ -343,6 +377,8 @@ class TDMPC2Agent:
             with replayed(start_rng):  # the same draws as the first pass: targets' noise, dropout
                 return self._model_losses(batch, flat)[0]
 
+        # every term is sharpened on world_model: its second pass is the whole loss
+        again = recompute_all if sam.target == "world_model" else self._reevaluate_terms(batch, cache)
         total, stats = sam_loss(
             sam,
             self.updates,
@@ -350,7 +386,7 @@ class TDMPC2Agent:
             scales,
             target_terms,
             self._params(components),
-            self._reevaluate_terms(batch, cache),
+            again,
             recompute_all,
         )
         return total, terms, cache, stats
@@ -391,7 +427,7 @@ class TDMPC2Agent:
         # draw the noise and the head pair once, so a SAM pass sees the same objective
         eps = torch.randn(*zs.shape[:-1], self.dims.action_dim, device=zs.device, dtype=zs.dtype)
         heads = two_heads(cfg.num_q)
-        rng = torch_rng_snapshot(self.device)
+        rng = rng_snapshot(self.device)
         loss, info = self._policy_loss(zs, eps, heads, None, update_scale=True)
         total, stats = loss, {}
         if cfg.sam.target == "policy":
@@ -464,6 +500,7 @@ class TDMPC2Agent:
 # ---- the agent registry's interface ---------------------------------------------------------
 
 Config = TDMPC2Config
+LOOP = "episodes"  # trained on whole episodes (flatwm.train.loop)
 
 
 def _episodic(cfg: TDMPC2Config, env_episodic: bool) -> bool:
@@ -472,12 +509,6 @@ def _episodic(cfg: TDMPC2Config, env_episodic: bool) -> bool:
 
 def make_agent(cfg: TDMPC2Config, env: Any, device: torch.device) -> TDMPC2Agent:
     return TDMPC2Agent(cfg, env.obs_dim, env.action_dim, env.max_episode_steps, _episodic(cfg, env.episodic), device)
-
-
-def make_trainer(cfg: TDMPC2Config, env: Any, agent: TDMPC2Agent, run_dir: Any, device: torch.device) -> Any:
-    from flatwm.train.loop import Trainer
-
-    return Trainer(cfg, env, agent, run_dir, device)
 
 
 def replay(cfg: TDMPC2Config, state: dict[str, Any]) -> tuple[Callable[[Any], dict[str, Tensor]], int]:
