@@ -180,6 +180,7 @@ def evaluate_and_log(trainer: Any, bar: Any) -> None:
         summary, values = evaluate(
             trainer.agent, trainer.env, cfg.eval_episodes, trainer.agent.discount, video, lambda: ev.update(1)
         )
+    bar.unpause()  # the step bar's rate and ETA leave the evaluation's time out
     trainer.logger.log("eval", {**trainer._common(), **summary, "seed": cfg.seed})
     for row in values:
         trainer.logger.log("value_error", {"step": step, **row})
