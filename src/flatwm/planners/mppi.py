@@ -63,6 +63,13 @@ def terminal_value(
 
 
 @torch.no_grad()
+def estimate_value(wm: TDMPC2WorldModel, z: Tensor, actions: Tensor, discount: float) -> Tensor:
+    """Discounted predicted rewards of ``actions`` (H, N, A) from ``z`` (N, L) plus the terminal
+    value: the average of two random Q-heads at the policy's action. Returns (N, 1)."""
+    return terminal_value(wm, *rollout(wm, z, actions, discount), actions.shape[0], discount)
+
+
+@torch.no_grad()
 def plan(
     wm: TDMPC2WorldModel,
     z: Tensor,
