@@ -41,8 +41,24 @@ def test_fisher_matches_scipy_and_the_paper_table() -> None:
     x, p = fisher_combined(ps)
     ref = scipy_stats.combine_pvalues(ps, method="fisher")
     assert x == pytest.approx(ref.statistic, rel=1e-12) and p == pytest.approx(ref.pvalue, rel=1e-10)
-    with pytest.raises(ValueError, match="p-values must lie in"):
-        fisher_combined([0.0, 0.5])
+    for bad in ([-0.1, 0.5], [0.5, 1.5], [math.nan]):
+        with pytest.raises(ValueError, match="p-values must lie in"):
+            fisher_combined(bad)
+
+
+def test_fisher_takes_p_zero_as_it_takes_p_one() -> None:
+    # a task won on every seed by one margin has p = 0, as one lost on every seed has p = 1
+    assert fisher_combined([0.0, 0.5]) == (math.inf, 0.0)
+    x, p = fisher_combined([1.0, 1.0])
+    assert x == 0.0 and p == 1.0
+
+
+@pytest.mark.parametrize(("p", "k"), [(1e-200, 1), (1e-200, 80), (1e-250, 3), (1e-300, 40), (0.01, 200), (5e-324, 2)])
+def test_fisher_does_not_overflow_on_tiny_p_or_many_tasks(p: float, k: int) -> None:
+    x, combined = fisher_combined([p] * k)
+    ref = scipy_stats.combine_pvalues([p] * k, method="fisher")
+    assert x == pytest.approx(ref.statistic, rel=1e-12)
+    assert combined == pytest.approx(ref.pvalue, rel=1e-9, abs=1e-300)
 
 
 def test_gains_reproduce_the_papers_dmc_headline() -> None:

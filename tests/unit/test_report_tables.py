@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -50,6 +51,19 @@ def test_tables_aggregate_seeds_at_the_last_common_step(tmp_path: Path) -> None:
     assert "Fisher's combined p over the 1 task(s) with a defined test" in text
     with pytest.raises(ValueError, match="not an evaluation step of every run"):
         returns_table(records, step=2000)
+
+
+def test_fisher_counts_a_task_won_on_every_seed_as_one_lost_on_every_seed(tmp_path: Path) -> None:
+    # cartpole: SAM ahead by exactly 10 on every seed (t = +inf, p = 0); reacher: behind by 10
+    # on every seed (t = -inf, p = 1); walker: every seed tied (no t): only walker is left out
+    for seed in (1, 2, 3):
+        for task, delta in (("dmc/cartpole-swingup", 10.0), ("dmc/reacher-easy", -10.0), ("dmc/walker-walk", 0.0)):
+            fake_run(tmp_path, task, seed, 0.0, {1000: 100.0 * seed})
+            fake_run(tmp_path, task, seed, 2.5e-5, {1000: 100.0 * seed + delta})
+    comp = comparisons(returns_table(load_runs([tmp_path])), "tdmpc2_sam", "tdmpc2")
+    assert comp["tests"]["dmc/cartpole-swingup"]["p"] == 0.0 and comp["tests"]["dmc/reacher-easy"]["p"] == 1.0
+    assert comp["fisher_tasks"] == ["dmc/cartpole-swingup", "dmc/reacher-easy"]
+    assert comp["fisher"] == (math.inf, 0.0)
 
 
 def test_paper_columns_equal_the_shipped_reference() -> None:

@@ -68,15 +68,24 @@ def paired_t_test(treated: Sequence[float], control: Sequence[float]) -> tuple[f
 
 
 def fisher_combined(p_values: Sequence[float]) -> tuple[float, float]:
-    """Fisher's method: X = -2 sum log p ~ chi^2 with 2k degrees of freedom; returns (X, p)."""
+    """Fisher's method: X = -2 sum log p ~ chi^2 with 2k degrees of freedom; returns (X, p).
+
+    A p of 0 (a test won on every seed by the same margin) is a valid value, as 1 is: it makes X
+    infinite and the combined p 0."""
     p = np.asarray(p_values, dtype=float)
-    if len(p) == 0 or np.any((p <= 0) | (p > 1)):
-        raise ValueError(f"p-values must lie in (0, 1], got {p.tolist()}")
+    if len(p) == 0 or np.any(~((p >= 0) & (p <= 1))):
+        raise ValueError(f"p-values must lie in [0, 1], got {p.tolist()}")
+    if np.any(p == 0):
+        return math.inf, 0.0
     x = float(-2 * np.log(p).sum()) + 0.0  # + 0.0: -0.0 when every p is 1
-    k = len(p)
-    # the chi^2 survival function with even degrees of freedom 2k has a closed form
+    # the chi^2 survival function with even degrees of freedom 2k has a closed form,
+    # exp(-x/2) sum_{i<k} (x/2)^i / i!, summed here in logs so that no term overflows
     half = x / 2
-    return x, float(math.exp(-half) * sum(half**i / math.factorial(i) for i in range(k)))
+    if half == 0:
+        return x, 1.0
+    logs = [i * math.log(half) - math.lgamma(i + 1) - half for i in range(len(p))]
+    top = max(logs)
+    return x, min(1.0, math.exp(top) * math.fsum(math.exp(v - top) for v in logs))
 
 
 def relative_gains(treated: Mapping[str, float], control: Mapping[str, float]) -> dict[str, float]:

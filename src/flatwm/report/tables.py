@@ -85,8 +85,9 @@ def comparisons(cells: list[Cell], treated: str, control: str) -> dict[str, Any]
             xb = [b.returns[b.seeds.index(s)] for s in seeds]
             t, p = paired_t_test(xa, xb)
             tests[task] = {"t": t, "p": p, "seeds": len(seeds)}
-    # a test with every seed tied has no t statistic: it says nothing, so Fisher leaves it out
-    combined = [t for t, v in tests.items() if 0 < v["p"] <= 1 and not math.isnan(v["t"])]
+    # a test with every seed tied has no t statistic: it says nothing, so Fisher leaves it out; one
+    # won (p = 0, t = +inf) or lost (p = 1, t = -inf) on every seed by the same margin counts alike
+    combined = [t for t, v in tests.items() if not math.isnan(v["t"])]
     ps = [tests[t]["p"] for t in combined]
     gains = (
         relative_gains({t: by[(t, treated)].mean for t in tasks}, {t: by[(t, control)].mean for t in tasks})
