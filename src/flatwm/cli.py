@@ -202,19 +202,42 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_diagnose(args: argparse.Namespace) -> int:
-    from flatwm.diagnostics.run import OUTPUT, diagnose_run, find_runs
+    from flatwm.diagnostics.run import OUTPUT, SPLITS, diagnose_run, find_runs
 
     runs = find_runs(Path(args.path))
-    print(f"{'run':60s} {'lambda_max':>11s} {'R1':>10s} {'bound (no Omega)':>17s} {'|V - V-hat|':>12s}")
+    splits = tuple(s for s in args.splits.split(",") if s)
+    common = None
+    if "common" in splits:
+        common = Path(args.path) / "common" if args.common == "auto" else Path(args.common)
+    header = " ".join(f"{f'lambda_max[{s}]':>20s}" for s in splits)
+    print(f"{'run':50s} {header} {'L-hat':>9s} {'R1(rho_train)':>13s} {'|V - V-hat|':>11s}")
     for run_dir in runs:
-        r = diagnose_run(run_dir, batches=args.batches, k=args.k, rho=args.rho, max_iter=args.max_iter, slq=args.slq)
-        measured = r["measured_value_error"]
-        shown = f"{measured['mean_abs_error']:12.3f}" if measured else f"{'-':>12s}"
-        print(
-            f"{str(run_dir)[-60:]:60s} {r['lambda_max_mean']:11.4g} {r['r1']['mean']:10.3g} "
-            f"{r['bound']['value_error_bound_without_omega']:17.4g} {shown}"
+        r = diagnose_run(
+            run_dir,
+            splits=splits,
+            common=common,
+            common_episodes=args.common_episodes,
+            common_seed=args.common_seed,
+            k=args.k,
+            radii=tuple(args.rho),
+            max_iter=args.max_iter,
+            slq=args.slq,
+            theorem_episodes=args.theorem_episodes,
+            seed=args.seed,
         )
-    print(f"wrote {OUTPUT} in {len(runs)} run director{'y' if len(runs) == 1 else 'ies'}")
+        lams = " ".join(f"{r['splits'][s]['lambda_max']:20.4g}" for s in splits)
+        th = r.get("theorem1")
+        terms = (
+            f"{th['l_hat']:9.3g} {th['r1_at_training_radius']:13.3g} {th['value_error']['mean_abs_error']:11.3f}"
+            if th
+            else f"{'-':>9s} {'-':>13s} {'-':>11s}"
+        )
+        print(f"{str(run_dir)[-50:]:50s} {lams} {terms}")
+    print(
+        f"wrote {OUTPUT} in {len(runs)} run director{'y' if len(runs) == 1 else 'ies'} (splits: {', '.join(splits)}; "
+        f"L-hat, R1 and |V - V-hat| on {args.theorem_episodes} fresh greedy episode(s): the computable part of "
+        f"Theorem 1, Omega omitted, not a bound; the split names accepted: {', '.join(SPLITS)})"
+    )
     return 0
 
 
@@ -253,8 +276,8 @@ def cmd_report(args: argparse.Namespace) -> int:
     for section in (
         radius_section(records, out),
         attachment_section(records),
-        value_error_section(records, out),
-        hessian_section(records),
+        value_error_section(records, out, treated, control),
+        hessian_section(records, treated, control),
         overhead_section(records, treated, control),
     ):
         if section:
@@ -315,9 +338,30 @@ def build_parser() -> argparse.ArgumentParser:
         "diagnose", help="Hessian spectrum, sharpness and value-error bound of runs: flatwm diagnose RUN_OR_SWEEP"
     )
     diagnose.add_argument("path", help="a run directory, or a folder of runs (a sweep's)")
-    diagnose.add_argument("--batches", type=int, default=4, help="replay mini-batches to diagnose on")
+    diagnose.add_argument(
+        "--splits",
+        default="train",
+        help="comma-separated data splits to measure on: train (what the run trained on), common",
+    )
+    diagnose.add_argument(
+        "--common",
+        default="auto",
+        help="folder of the common held-out datasets, one file per task, collected there when missing (auto: PATH/common)",
+    )
+    diagnose.add_argument("--common-episodes", type=int, default=2, help="episodes a new common dataset collects")
+    diagnose.add_argument("--common-seed", type=int, default=0, help="seed of a new common dataset's env and actions")
     diagnose.add_argument("--k", type=int, default=3, help="how many top Hessian eigenvalues")
-    diagnose.add_argument("--rho", type=float, default=0.05, help="radius of the first-order sharpness R1")
+    diagnose.add_argument(
+        "--rho",
+        type=float,
+        action="append",
+        default=[],
+        help="a further radius for R1 (repeatable); the run's own always",
+    )
+    diagnose.add_argument(
+        "--theorem-episodes", type=int, default=1, help="fresh greedy episodes for Theorem 1's terms (0: none)"
+    )
+    diagnose.add_argument("--seed", type=int, default=0, help="seed of those episodes and of the Lanczos starts")
     diagnose.add_argument("--max-iter", type=int, default=100, help="Lanczos steps (Hessian-vector products) at most")
     diagnose.add_argument(
         "--slq", action="store_true", help="also the eigenvalue density (stochastic Lanczos quadrature) and its plot"

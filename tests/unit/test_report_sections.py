@@ -17,7 +17,7 @@ from flatwm.report.sections import (
     radius_section,
     value_error_section,
 )
-from flatwm.report.stats import sem
+from flatwm.report.stats import paired_t_test, sem
 
 
 def run(
@@ -42,8 +42,20 @@ def run(
     )
     (d / "train.csv").write_text(f"step,steps_per_second\n500,{2 * sps}\n1000,{sps}\n")
     if lam is not None:
+        split = {"lambda_max": lam, "per_batch_spread": {"mean": 2 * lam, "std": 1.0, "min": lam, "max": 3 * lam}}
+        terms = {
+            "name": "the bound's computable part (Omega omitted)",
+            "episodes": 1,
+            "seed": 0,
+            "l_hat": lam / 1000,
+            "r1_at_training_radius": lam / 100,
+            "m_loss": lam / 10,
+            "n": 500,
+            "sqrt_m_loss_over_n": (lam / 5000) ** 0.5,
+            "value_error": {"mean_abs_error": lam / 10},
+        }
         (d / "diagnostics.json").write_text(
-            json.dumps({"lambda_max_mean": lam, "r1": {"mean": lam / 100}, "step": 1000})
+            json.dumps({"loss": "the consistency loss", "step": 1000, "splits": {"train": split}, "theorem1": terms})
         )
     return d
 
@@ -52,9 +64,9 @@ def run(
 def runs(tmp_path: Path) -> Path:
     root = tmp_path / "runs"
     for seed in (1, 2):
-        run(root, "dmc/humanoid-run", seed, 0.0, "dynamics", 100.0 + seed, sps=10.0, lam=140.0 + seed)
+        run(root, "dmc/humanoid-run", seed, 0.0, "dynamics", 100.0 + seed, sps=10.0, lam=140.0 + 2 * seed)
         for rho, ret in ((1e-3, 80.0), (5e-7, 150.0)):
-            run(root, "dmc/humanoid-run", seed, rho, "dynamics", ret + seed, sps=8.0, lam=90.0 + seed)
+            run(root, "dmc/humanoid-run", seed, rho, "dynamics", ret + seed, sps=8.0, lam=90.0 + seed**2)
         run(root, "dmc/humanoid-run", seed, 5e-7, "policy", 120.0 + 2 * seed, sps=9.0)
     return root
 
@@ -77,12 +89,22 @@ def test_hessian_value_error_and_overhead(runs: Path, tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
     records = load_runs([runs])
     text = hessian_section(records)
-    assert "| dmc/humanoid-run | tdmpc2 | 2 | 141.5 ± 0.5 |" in text and "141.6 |" in text  # Table 8's value beside
+    assert "| dmc/humanoid-run | train | tdmpc2 | 0 | 2 | 143.0 ± 1.0 | 286 ± 1 | 1000 | 141.6 |" in text  # Table 8
     assert "2 run(s) have no diagnostics.json" in text  # the policy-target runs
+    # paired by seed as returns are: SAM's lambda_max 91, 94 against 142, 144; lower is flatter
+    t, p = paired_t_test([142.0, 144.0], [91.0, 94.0])
+    assert f"| dmc/humanoid-run | 0.001 | -50.5 | {t:.2f} | {p:.3f} | 2 |" in text
+    assert "lambda_max on the train split, tdmpc2_sam against tdmpc2, paired by seed" in text
+    terms = "| 0.143 | 1.43 | 14.3 | 500 | 0.169 | 14.3 ± 0.1 |"
+    assert "| dmc/humanoid-run | tdmpc2 | 0 | 2 " + terms in text  # Theorem 1's terms, means over the two runs
+    assert "abs(V - V-hat) on the diagnosed episodes, tdmpc2_sam against tdmpc2" in text
     text = value_error_section(records, tmp_path)
     # per run at step 1000: mean(seed, 3 seed) = 2 seed -> runs 2 and 4
     assert f"| dmc/humanoid-run | tdmpc2 | 1000 | 2 | 3.000 ± {sem([2.0, 4.0]):.3f} |" in text
     assert (tmp_path / "value_error.png").stat().st_size > 0
+    # every method's error is 2 * seed: paired by seed, SAM ties the baseline on every seed
+    assert "abs(V - V-hat) at each method's last common evaluation step, tdmpc2_sam against tdmpc2" in text
+    assert "| dmc/humanoid-run | 5e-07 | 0 | undefined (every seed tied) | 1.000 | 2 |" in text
     text = overhead_section(records, "tdmpc2_sam", "tdmpc2")
     assert "| dmc/humanoid-run | 0.1000 | 0.1250 | 1.25x |" in text
     # a run that stopped short of its budget has not paid its share of updates: it is left out

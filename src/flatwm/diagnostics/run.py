@@ -1,23 +1,26 @@
 """Diagnose a finished (or checkpointed) run: how sharp its dynamics loss is, and how far off its values are.
 
-From the run's checkpoint (which must hold its replay buffer, ``save_buffer=true``), on
-``batches`` replay mini-batches: the top Hessian eigenvalues of the dynamics loss w.r.t. the
-dynamics weights (the paper's Table 8; TD-MPC2's consistency loss, TWISTER's dynamics KL on the
-TSSM), the first-order sharpness R1 at radius
-``rho``, optionally the Hessian's eigenvalue density by stochastic Lanczos quadrature (with a
-plot when matplotlib is installed), and the computable terms of the paper's value-error bound:
+From the run's checkpoint (which must hold its replay buffer, ``save_buffer=true``), on named
+splits of whole windows (``flatwm.diagnostics.splits``: ``train``, what the run trained on, and
+``common``, a held-out dataset shared by every run of the task):
 
-    gamma / (1 - gamma)^2 * (L_hat + R1 + sqrt(M_loss / n))
+* the top-k Hessian eigenvalues of the split's dynamics loss w.r.t. the dynamics weights (the
+  paper's Table 8: TD-MPC2's consistency loss, *not* multiplied by ``consistency_coef``;
+  TWISTER's dynamics KL on the TSSM), by Hessian-vector products of the loss over all of the
+  split's batches, and beside it the spread of each batch's own lambda_max;
+* optionally its eigenvalue density by stochastic Lanczos quadrature (with a plot).
 
-with L_hat the mean one-step latent prediction error on the diagnosed samples, M_loss the
-largest one-step error seen there, and n the transitions in the replay buffer. The bound's
-capacity term (Omega) is omitted: it is not computable from a run. Beside it, the measured mean
-|V - V-hat| of the run's last evaluation (``value_error.csv``). Writes ``diagnostics.json``.
+And the computable terms of the paper's Theorem 1 (TD-MPC2), on fresh greedy episodes of the
+evaluated policy (the checkpoint's agent, ``eval_mode``; environment and torch seeded with
+``seed``, so every run of a task meets the same initial states): L-hat the mean one-step latent
+error on their transitions, R1 of that loss at the run's training radius and at every radius
+asked for, M_loss the largest per-transition error, n the transitions; beside them |V - V-hat|
+measured on the same episodes. The capacity term Omega is not computable from a run and is
+omitted: these are the bound's computable part, not a bound. Writes ``diagnostics.json``.
 """
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 from pathlib import Path
@@ -28,13 +31,27 @@ import torch
 
 from flatwm.agents import agent_module
 from flatwm.config import from_dict
+from flatwm.diagnostics._params import gradient, param_list
 from flatwm.diagnostics.density import density, hessian_spectrum_slq
 from flatwm.diagnostics.hessian import hessian_top_eigenvalues
 from flatwm.diagnostics.sharpness import first_order_sharpness
+from flatwm.diagnostics.splits import (
+    Split,
+    collect_common,
+    common_path,
+    common_split,
+    episode_batches,
+    load_common,
+    train_split,
+)
 from flatwm.train import checkpoint
+from flatwm.train.loop import evaluate
 from flatwm.train.run import setup
+from flatwm.train.seeding import set_seed
 
 OUTPUT = "diagnostics.json"
+SPLITS = ("train", "common")
+COMPUTABLE_PART = "the bound's computable part (Omega omitted)"
 
 
 def find_runs(path: Path) -> list[Path]:
@@ -47,28 +64,127 @@ def find_runs(path: Path) -> list[Path]:
     return runs
 
 
-def _last_value_error(run_dir: Path) -> dict[str, float] | None:
-    path = run_dir / "value_error.csv"
-    if not path.exists():
-        return None
-    with path.open(newline="") as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
-        return None
-    last = max(int(r["step"]) for r in rows)
-    errors = [float(r["abs_error"]) for r in rows if int(r["step"]) == last]
-    return {"step": last, "mean_abs_error": float(np.mean(errors)), "episodes": len(errors)}
+def _loss_description(agent_name: str, cfg: Any) -> str:
+    if agent_name == "tdmpc2":
+        return (
+            f"TD-MPC2's consistency loss over the horizon {cfg.horizon} (latent MSE, weights rho^t, rho={cfg.rho}), "
+            f"w.r.t. the dynamics weights with the encoder's outputs held fixed; not multiplied by "
+            f"consistency_coef={cfg.consistency_coef}, so the trained objective's curvature is that times this"
+        )
+    return "TWISTER's dynamics KL (posterior modes held fixed, no free nats) w.r.t. the TSSM weights"
+
+
+def split_curvature(agent: Any, split: Split, k: int, max_iter: int, seed: int, slq: bool) -> dict[str, Any]:
+    """lambda_max (top ``k``) of the split's weighted loss, each batch's own lambda_max, the loss."""
+    parts = [agent.dynamics_loss(b) for b in split.batches]
+    params = param_list(parts[0][1])
+    total = sum(split.weights)
+    shares = [w / total for w in split.weights]
+
+    def loss() -> torch.Tensor:
+        return sum(c * fn() for c, (fn, _, _) in zip(shares, parts))
+
+    top = hessian_top_eigenvalues(loss, params, k=k, max_iter=max_iter, seed=seed)
+    per_batch = [hessian_top_eigenvalues(fn, params, k=1, max_iter=max_iter, seed=seed)[0] for fn, _, _ in parts]
+    with torch.no_grad():
+        value = float(loss())
+    out: dict[str, Any] = {
+        "definition": split.definition,
+        **split.info,
+        "batches": len(parts),
+        "loss": value,
+        "hessian_top_eigenvalues": top,
+        "lambda_max": top[0],
+        "per_batch_lambda_max": per_batch,
+        "per_batch_spread": {
+            "mean": float(np.mean(per_batch)),
+            "std": float(np.std(per_batch, ddof=1)) if len(per_batch) > 1 else None,
+            "min": float(np.min(per_batch)),
+            "max": float(np.max(per_batch)),
+        },
+    }
+    if slq:
+        nodes, weights = hessian_spectrum_slq(loss, params, steps=min(max_iter, 80), probes=2, seed=seed)
+        lo, hi = float(nodes.min()), float(nodes.max())
+        pad = 0.05 * (hi - lo + 1e-12)
+        grid = np.linspace(lo - pad, hi + pad, 400)
+        sigma = max((hi - lo) / 100, 1e-8)
+        out["slq"] = {
+            "nodes": nodes.tolist(),
+            "weights": weights.tolist(),
+            "grid": grid.tolist(),
+            "density": density(nodes, weights, grid, sigma).tolist(),
+            "sigma": sigma,
+        }
+    return out
+
+
+def squared_gradient_norm(loss_fn: Any, params: Any) -> float:
+    """R1 at radius 0: ``||grad L(w)||^2``."""
+    _, grads = gradient(loss_fn, param_list(params))
+    return float(sum((g.double() ** 2).sum() for g in grads))
+
+
+def theorem_terms(agent: Any, env: Any, cfg: Any, episodes: int, radii: list[float], seed: int) -> dict[str, Any]:
+    """Theorem 1's computable terms on ``episodes`` fresh greedy episodes of the agent."""
+    set_seed(seed)
+    recorded: list[dict[str, torch.Tensor]] = []
+    summary, values = evaluate(agent, env, episodes, agent.discount, record=recorded)
+    batches = [b for ep in recorded for b in episode_batches(ep, 1, cfg.batch_size)]
+    parts = [agent.dynamics_loss(b) for b in batches]
+    params = parts[0][1]
+    errors = torch.cat([p[2] for p in parts])
+    n = int(errors.numel())
+
+    def one_step() -> torch.Tensor:  # the mean one-step latent error over all n transitions
+        return sum(fn() * (e.numel() / n) for fn, _, e in parts)
+
+    r1 = {
+        f"{rho:g}": squared_gradient_norm(one_step, params)
+        if rho == 0
+        else first_order_sharpness(one_step, params, rho)
+        for rho in radii
+    }
+    l_hat, m_loss = float(errors.mean()), float(errors.max())
+    return {
+        "name": COMPUTABLE_PART,
+        "omitted": "the capacity term Omega of the paper's Theorem 1 is not computable from a run",
+        "episodes": episodes,
+        "seed": seed,
+        "loss": "one-step latent MSE (mean over latent dims) on the episodes' transitions, encoder outputs fixed",
+        "l_hat": l_hat,
+        "r1": r1,
+        "training_radius": float(cfg.sam.rho),
+        "r1_at_training_radius": r1[f"{float(cfg.sam.rho):g}"],
+        "m_loss": m_loss,
+        "n": n,
+        "sqrt_m_loss_over_n": math.sqrt(m_loss / n),
+        "gamma": float(agent.discount),
+        "return": summary["episode_reward"],
+        "value_error": {"mean_abs_error": summary["value_abs_error"], "per_episode": values},
+    }
 
 
 def diagnose_run(
     run_dir: Path,
-    batches: int = 4,
+    splits: tuple[str, ...] = ("train",),
+    common: Path | None = None,
+    common_episodes: int = 2,
+    common_seed: int = 0,
     k: int = 3,
-    rho: float = 0.05,
+    radii: tuple[float, ...] = (),
     max_iter: int = 100,
     slq: bool = False,
+    theorem_episodes: int = 1,
     seed: int = 0,
 ) -> dict[str, Any]:
+    """Diagnose ``run_dir`` on ``splits``; ``common`` is the folder of the common datasets (one
+    file per task, collected there with ``common_episodes`` and ``common_seed`` when missing)."""
+    bad = [s for s in splits if s not in SPLITS]
+    if bad or not splits:
+        raise ValueError(f"splits must be some of {list(SPLITS)}, got {list(splits)}")
+    if "common" in splits and common is None:
+        raise ValueError("the common split needs the folder of the common datasets (--common DIR)")
     state = checkpoint.load(run_dir / checkpoint.CHECKPOINT)
     if state["buffer"] is None:
         raise ValueError(
@@ -76,70 +192,47 @@ def diagnose_run(
         )
     saved = dict(state["config"])
     module = agent_module(saved["agent"])
-    cfg = from_dict(module.Config, {**saved, "device": "cpu"})
+    cfg = from_dict(module.Config, {**saved, "device": "cpu", "seed": seed})
     env, agent, _ = setup(cfg)
-    env.close()
-    agent.load_state_dict(state["agent"])
-    agent.model.eval()
-    sample, n = module.replay(cfg, state["buffer"])
-    rng = np.random.default_rng(seed)
-    eigen, r1, one_step, slq_nodes, slq_weights = [], [], [], [], []
-    for i in range(batches):
-        loss_fn, params, errors = agent.dynamics_loss(sample(rng))
-        eigen.append(hessian_top_eigenvalues(loss_fn, params, k=k, max_iter=max_iter, seed=seed + i))
-        r1.append(first_order_sharpness(loss_fn, params, rho, seed=seed + i))
-        one_step.append(errors)
-        if slq:
-            nodes, weights = hessian_spectrum_slq(loss_fn, params, steps=min(max_iter, 80), probes=1, seed=seed + i)
-            slq_nodes.append(nodes[0])
-            slq_weights.append(weights[0])
-    errors = torch.cat(one_step)
-    gamma = float(agent.discount)
-    l_hat, m_loss, r1_mean = float(errors.mean()), float(errors.max()), float(np.mean(r1))
-    generalisation = math.sqrt(m_loss / max(n, 1))
-    result: dict[str, Any] = {
-        "run_dir": str(run_dir),
-        "task": cfg.task,
-        "step": state["loop"]["step"],
-        "sam": saved["sam"],
-        "batches": batches,
-        "batch_size": cfg.batch_size,
-        "hessian_top_eigenvalues": eigen,
-        "lambda_max_mean": float(np.mean([e[0] for e in eigen])),
-        "lambda_max_sem": float(np.std([e[0] for e in eigen], ddof=1) / math.sqrt(batches)) if batches > 1 else None,
-        "r1": {"rho": rho, "per_batch": r1, "mean": r1_mean},
-        "bound": {
-            "gamma": gamma,
-            "l_hat": l_hat,
-            "r1": r1_mean,
-            "m_loss": m_loss,
-            "n": n,
-            "sqrt_m_loss_over_n": generalisation,
-            "value_error_bound_without_omega": gamma / (1 - gamma) ** 2 * (l_hat + r1_mean + generalisation),
-            "omitted": "the capacity term Omega of the paper's Theorem 1 is not computable from a run",
-        },
-        "measured_value_error": _last_value_error(run_dir),
-    }
-    if slq:
-        nodes, weights = np.stack(slq_nodes), np.stack(slq_weights)
-        lo, hi = float(nodes.min()), float(nodes.max())
-        pad = 0.05 * (hi - lo + 1e-12)
-        grid = np.linspace(lo - pad, hi + pad, 400)
-        sigma = max((hi - lo) / 100, 1e-8)
-        dens = density(nodes, weights, grid, sigma)
-        result["slq"] = {
-            "nodes": nodes.tolist(),
-            "weights": weights.tolist(),
-            "grid": grid.tolist(),
-            "density": dens.tolist(),
-            "sigma": sigma,
+    try:
+        agent.load_state_dict(state["agent"])
+        agent.model.eval()
+        result: dict[str, Any] = {
+            "run_dir": str(run_dir),
+            "task": cfg.task,
+            "seed": int(saved["seed"]),
+            "step": state["loop"]["step"],
+            "sam": saved["sam"],
+            "loss": _loss_description(saved["agent"], cfg),
+            "splits": {},
         }
-        _plot_density(run_dir / "hessian_density.png", grid, dens, cfg.task)
+        for name in splits:
+            if name == "train":
+                split = train_split(cfg, state, env.max_episode_steps)
+            else:
+                assert common is not None
+                path = common_path(common, cfg.task)
+                data = (
+                    load_common(path, cfg.task)
+                    if path.exists()
+                    else collect_common(cfg.task, path, common_episodes, common_seed, cfg.env_import)
+                )
+                if "episodes" not in state["buffer"]:
+                    raise ValueError(f"the common split is defined for episode replays (TD-MPC2), not {saved['agent']}")
+                split = common_split(data, cfg.horizon, cfg.batch_size, path)
+            result["splits"][name] = split_curvature(agent, split, k, max_iter, seed, slq)
+            if slq:
+                _plot_density(run_dir / f"hessian_density_{name}.png", result["splits"][name]["slq"], cfg.task, name)
+        if theorem_episodes > 0 and "episodes" in state["buffer"]:
+            wanted = sorted({float(cfg.sam.rho), *radii})
+            result["theorem1"] = theorem_terms(agent, env, cfg, theorem_episodes, wanted, seed)
+    finally:
+        env.close()
     (run_dir / OUTPUT).write_text(json.dumps(result, indent=2) + "\n")
     return result
 
 
-def _plot_density(path: Path, grid: np.ndarray, dens: np.ndarray, title: str) -> None:
+def _plot_density(path: Path, slq: dict[str, Any], task: str, split: str) -> None:
     try:
         import matplotlib
 
@@ -148,10 +241,10 @@ def _plot_density(path: Path, grid: np.ndarray, dens: np.ndarray, title: str) ->
     except ImportError:  # the plot is optional: pip install 'flatwm[report]'
         return
     fig, ax = plt.subplots(figsize=(5, 3.2))
-    ax.semilogy(grid, np.maximum(dens, 1e-12))
+    ax.semilogy(slq["grid"], np.maximum(slq["density"], 1e-12))
     ax.set_xlabel("eigenvalue of the dynamics-loss Hessian")
     ax.set_ylabel("density (SLQ)")
-    ax.set_title(title)
+    ax.set_title(f"{task}, {split} split")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

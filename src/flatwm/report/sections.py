@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from flatwm.report.load import DEFAULT_TARGETS, RunRecord
-from flatwm.report.stats import sem
+from flatwm.report.stats import paired_t_test, sem
 
 
 def _paper(name: str) -> list[dict[str, str]]:
@@ -143,46 +143,171 @@ def attachment_section(records: list[RunRecord]) -> str:
     return "\n".join(lines) + "\n" if lines else ""
 
 
-# ---- the top Hessian eigenvalue ---------------------------------------------------------------
+# ---- paired tests by seed -------------------------------------------------------------------
 
 
-def hessian_section(records: list[RunRecord]) -> str:
-    """lambda_max of the dynamics loss per task and method, from each run's ``diagnostics.json``."""
-    found: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
-    missing = 0
+def paired_rows(
+    values: dict[tuple[str, str, float], dict[int, float]], treated: str, control: str, lower_is_better: bool
+) -> list[dict[str, Any]]:
+    """``values[(task, method, rho)][seed]``: per task and treated radius, the one-tailed paired
+    t-test over the seeds both arms have (``treated`` better: higher, or lower with
+    ``lower_is_better``), as the returns table tests returns."""
+    rows = []
+    for (task, method, rho), by_seed in sorted(values.items()):
+        if method != treated:
+            continue
+        base = [v for (t, m, _), v in values.items() if t == task and m == control]
+        if len(base) != 1:  # none, or several baselines: nothing to pair with
+            continue
+        seeds = sorted(set(by_seed) & set(base[0]))
+        if len(seeds) < 2:
+            continue
+        a, b = [by_seed[s] for s in seeds], [base[0][s] for s in seeds]
+        t, p = paired_t_test(b, a) if lower_is_better else paired_t_test(a, b)
+        rows.append(
+            {"task": task, "rho": rho, "difference": float(np.mean(a) - np.mean(b)), "t": t, "p": p, "seeds": seeds}
+        )
+    return rows
+
+
+def _paired_table(rows: list[dict[str, Any]], treated: str, control: str, quantity: str, better: str) -> list[str]:
+    if not rows:
+        return []
+    lines = [
+        "",
+        f"{quantity}, {treated} against {control}, paired by seed (one-tailed: {treated} {better}):",
+        "",
+        f"| task | {treated} rho | mean difference ({treated} - {control}) | t | p | seeds |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        t = "undefined (every seed tied)" if math.isnan(r["t"]) else f"{r['t']:.2f}"
+        lines.append(f"| {r['task']} | {r['rho']:g} | {r['difference']:.4g} | {t} | {r['p']:.3f} | {len(r['seeds'])} |")
+    return lines
+
+
+# ---- the top Hessian eigenvalue and Theorem 1's terms ----------------------------------------
+
+
+def hessian_section(records: list[RunRecord], treated: str = "tdmpc2_sam", control: str = "tdmpc2") -> str:
+    """lambda_max of the dynamics loss per task, split and method, from each run's
+    ``diagnostics.json``, with paired tests by seed; Theorem 1's computable terms beside
+    |V - V-hat| on the same episodes."""
+    found: dict[tuple[str, str, float], list[tuple[RunRecord, dict[str, Any]]]] = defaultdict(list)
+    missing = old = 0
     for r in records:
         path = r.run_dir / "diagnostics.json"
-        if path.exists():
-            found[(r.task, r.method)].append(json.loads(path.read_text()))
-        else:
+        if not path.exists():
             missing += 1
+            continue
+        d = json.loads(path.read_text())
+        if "splits" not in d:
+            old += 1
+            continue
+        found[(r.task, r.method, float(r.sam.get("rho") or 0.0))].append((r, d))
     lines = ["## Top Hessian eigenvalue of the dynamics loss", ""]
     if not found:
         lines.append(f"No run has diagnostics yet ({missing} without): run `flatwm diagnose` on the runs first.")
+        if old:
+            lines.append(
+                f"{old} run(s) have a diagnostics.json from before the named splits (no comparable data): "
+                "run `flatwm diagnose` on their checkpoints again."
+            )
         return "\n".join(lines) + "\n"
-    paper = {p["task"]: p for p in _paper("paper_table8_hessian.csv")}
+    loss = next(iter(found.values()))[0][1]["loss"]
     lines += [
-        "| task | method | runs | lambda_max (mean ± SEM) | R1 | step | the paper's |",
-        "|---|---|---|---|---|---|---|",
+        f"The loss: {loss}. lambda_max is that of the split's whole loss (Hessian-vector products over all "
+        "of its batches); beside it, each batch's own lambda_max (mean ± SD over batches, mean over runs).",
+        "",
+        "| task | split | method | rho | runs | lambda_max (mean ± SEM) | per-batch lambda_max | step | the paper's |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
-    for (task, method), diags in sorted(found.items()):
-        lam = [d["lambda_max_mean"] for d in diags]
-        r1 = [d["r1"]["mean"] for d in diags]
-        ref = paper.get(_short(task), {}).get(f"{method}_lambda_max")
-        lines.append(
-            f"| {task} | {method} | {len(diags)} | {_spread(lam)} | {np.mean(r1):.3g} | "
-            f"{', '.join(sorted({str(d['step']) for d in diags}))} | {ref or '—'} |"
+    paper = {p["task"]: p for p in _paper("paper_table8_hessian.csv")}
+    splits = sorted({s for group in found.values() for _, d in group for s in d["splits"]})
+    for split in splits:
+        for (task, method, rho), group in sorted(found.items()):
+            diags = [d["splits"][split] for _, d in group if split in d["splits"]]
+            if not diags:
+                continue
+            spread = [d["per_batch_spread"] for d in diags]
+            sd = [s["std"] for s in spread if s["std"] is not None]
+            per_batch = f"{np.mean([s['mean'] for s in spread]):.3g}" + (f" ± {np.mean(sd):.3g}" if sd else "")
+            ref = paper.get(_short(task), {}).get(f"{method}_lambda_max")
+            steps = ", ".join(sorted({str(d["step"]) for _, d in group}))
+            lines.append(
+                f"| {task} | {split} | {method} | {rho:g} | {len(diags)} | {_spread([d['lambda_max'] for d in diags])} | "
+                f"{per_batch} | {steps} | {ref or '—'} |"
+            )
+    for split in splits:
+        values = {
+            key: {r.seed: d["splits"][split]["lambda_max"] for r, d in group if split in d["splits"]}
+            for key, group in found.items()
+        }
+        lines += _paired_table(
+            paired_rows(values, treated, control, lower_is_better=True),
+            treated,
+            control,
+            f"lambda_max on the {split} split",
+            "flatter",
         )
+    lines += _theorem_lines(found, treated, control)
     if missing:
         lines.append(f"\n{missing} run(s) have no diagnostics.json and are left out.")
+    if old:
+        lines.append(
+            f"\n{old} run(s) have a diagnostics.json from before the named splits and are left out: "
+            "run `flatwm diagnose` on their checkpoints again."
+        )
     return "\n".join(lines) + "\n"
+
+
+def _theorem_lines(
+    found: dict[tuple[str, str, float], list[tuple[RunRecord, dict[str, Any]]]], treated: str, control: str
+) -> list[str]:
+    with_terms = {key: [(r, d["theorem1"]) for r, d in group if "theorem1" in d] for key, group in found.items()}
+    with_terms = {key: group for key, group in with_terms.items() if group}
+    if not with_terms:
+        return []
+    first = next(iter(with_terms.values()))[0][1]
+    lines = [
+        "",
+        f"### Theorem 1: {first['name']}",
+        "",
+        f"On {first['episodes']} fresh greedy episode(s) per run of the final policy, the environment seeded with "
+        f"{first['seed']} for every run: L-hat the mean one-step latent error on their transitions, R1 of that "
+        "loss at the run's training radius, M_loss the largest one-step error, n the transitions, and |V - V-hat| "
+        "on the same episodes (mean over runs). Omega is not computable from a run: these terms are not a bound.",
+        "",
+        "| task | method | rho | runs | L-hat | R1 at rho | M_loss | n | sqrt(M_loss / n) | abs(V - V-hat) (mean ± SEM) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for (task, method, rho), group in sorted(with_terms.items()):
+        terms = [t for _, t in group]
+        lines.append(
+            f"| {task} | {method} | {rho:g} | {len(terms)} | {np.mean([t['l_hat'] for t in terms]):.3g} | "
+            f"{np.mean([t['r1_at_training_radius'] for t in terms]):.3g} | {np.mean([t['m_loss'] for t in terms]):.3g} | "
+            f"{int(np.mean([t['n'] for t in terms]))} | {np.mean([t['sqrt_m_loss_over_n'] for t in terms]):.3g} | "
+            f"{_spread([t['value_error']['mean_abs_error'] for t in terms])} |"
+        )
+    values = {key: {r.seed: t["value_error"]["mean_abs_error"] for r, t in group} for key, group in with_terms.items()}
+    lines += _paired_table(
+        paired_rows(values, treated, control, lower_is_better=True),
+        treated,
+        control,
+        "abs(V - V-hat) on the diagnosed episodes",
+        "closer",
+    )
+    return lines
 
 
 # ---- value error ------------------------------------------------------------------------------
 
 
-def value_error_section(records: list[RunRecord], out: Path | None) -> str:
-    """Mean |V - V-hat| per task and method at the last common evaluation step, and the figures."""
+def value_error_section(
+    records: list[RunRecord], out: Path | None, treated: str = "tdmpc2_sam", control: str = "tdmpc2"
+) -> str:
+    """Mean |V - V-hat| per task and method at the last common evaluation step, paired tests by
+    seed, and the figures."""
     with_values = [r for r in records if r.value_errors]
     if not with_values:
         return ""
@@ -195,6 +320,7 @@ def value_error_section(records: list[RunRecord], out: Path | None) -> str:
     groups: dict[tuple[str, str], list[RunRecord]] = defaultdict(list)
     for r in with_values:
         groups[(r.task, r.method)].append(r)
+    paired: dict[tuple[str, str, float], dict[int, float]] = defaultdict(dict)
     for (task, method), runs in sorted(groups.items()):
         steps = set.intersection(*({int(v["step"]) for v in r.value_errors} for r in runs))
         if not steps:
@@ -202,6 +328,15 @@ def value_error_section(records: list[RunRecord], out: Path | None) -> str:
         at = max(steps)
         per_run = [float(np.mean([v["abs_error"] for v in r.value_errors if int(v["step"]) == at])) for r in runs]
         lines.append(f"| {task} | {method} | {at} | {len(runs)} | {_spread(per_run)} |")
+        for r, e in zip(runs, per_run):
+            paired[(task, method, float(r.sam.get("rho") or 0.0))][r.seed] = e
+    lines += _paired_table(
+        paired_rows(paired, treated, control, lower_is_better=True),
+        treated,
+        control,
+        "abs(V - V-hat) at each method's last common evaluation step",
+        "closer",
+    )
     if out is not None:
         from flatwm.report import plots
 

@@ -123,18 +123,28 @@ def _entry(obs: Tensor, action: Tensor, reward: float, terminated: float) -> dic
 
 
 def evaluate(
-    agent: Agent, env: Env, episodes: int, discount: float, video: Path | None = None
+    agent: Agent,
+    env: Env,
+    episodes: int,
+    discount: float,
+    video: Path | None = None,
+    record: list[dict[str, Tensor]] | None = None,
 ) -> tuple[dict[str, float], list[dict[str, float]]]:
     """Greedy episodes; also each episode's V-hat(s0) against its discounted return. With ``video``,
-    the first episode is rendered and written there as an MP4."""
+    the first episode is rendered and written there as an MP4; with ``record``, each episode is
+    appended to it as the replay stores one."""
     returns, successes, lengths, values = [], [], [], []
     for i in range(episodes):
         obs, done, ret, mc, scale, t = env.reset(), False, 0.0, 0.0, 1.0, 0
         frames = [env.render()] if video is not None and i == 0 else None  # type: ignore[attr-defined]
+        entries = [] if record is None else [_entry(obs, torch.full((env.action_dim,), math.nan), math.nan, math.nan)]
         v_hat = agent.value_estimate(obs)
         info: dict[str, float] = {}
         while not done:
-            obs, reward, done, info = env.step(agent.act(obs, t0=t == 0, eval_mode=True))
+            action = agent.act(obs, t0=t == 0, eval_mode=True)
+            obs, reward, done, info = env.step(action)
+            if record is not None:
+                entries.append(_entry(obs, action, reward, info.get("terminated", 0.0)))
             if frames is not None:
                 frames.append(env.render())  # type: ignore[attr-defined]
             ret += reward
@@ -143,6 +153,8 @@ def evaluate(
             t += 1
         if frames is not None and video is not None:
             write_mp4(frames, video, env.render_fps)  # type: ignore[attr-defined]
+        if record is not None:
+            record.append(_stack(entries))
         returns.append(ret)
         successes.append(info.get("success", 0.0))
         lengths.append(t)
