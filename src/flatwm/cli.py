@@ -224,6 +224,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
             slq=args.slq,
             theorem_episodes=args.theorem_episodes,
             seed=args.seed,
+            spread_batches=args.spread_batches,
         )
         lams = " ".join(f"{r['splits'][s]['lambda_max']:20.4g}" for s in splits)
         th = r.get("theorem1")
@@ -360,6 +361,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     diagnose.add_argument(
         "--theorem-episodes", type=int, default=1, help="fresh greedy episodes for Theorem 1's terms (0: none)"
+    )
+    diagnose.add_argument(
+        "--spread-batches", type=int, default=8, help="batches, evenly spaced, whose own lambda_max gives the spread"
     )
     diagnose.add_argument("--seed", type=int, default=0, help="seed of those episodes and of the Lanczos starts")
     diagnose.add_argument("--max-iter", type=int, default=100, help="Lanczos steps (Hessian-vector products) at most")

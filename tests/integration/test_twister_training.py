@@ -126,9 +126,10 @@ def test_diagnose_a_twister_run(tmp_path: Path) -> None:
     from flatwm.diagnostics.run import OUTPUT, diagnose_run
 
     run_dir = train(config(tmp_path / "run", steps=60, eval_freq=60))
-    result = diagnose_run(run_dir, batches=2, k=2, max_iter=15, rho=0.01)
+    result = diagnose_run(run_dir, k=2, max_iter=15)
     assert (run_dir / OUTPUT).exists()
-    top = result["hessian_top_eigenvalues"]
-    assert len(top) == 2 and all(len(e) == 2 and e[0] >= e[1] for e in top)
-    assert result["bound"]["n"] == 61 and result["bound"]["l_hat"] > 0  # the steps in the replay, the mean KL
-    assert result["measured_value_error"] is not None
+    split = result["splits"]["train"]
+    top = split["hessian_top_eigenvalues"]
+    assert len(top) == 2 and top[0] >= top[1] and len(split["per_batch_lambda_max"]) == split["batches"] == 1
+    assert split["steps"] == 61 and split["loss"] > 0  # the steps in the replay, the mean KL on them
+    assert "TD-MPC2 runs, not twister" in result["theorem1_not_computed"]

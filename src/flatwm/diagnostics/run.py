@@ -7,7 +7,7 @@ splits of whole windows (``flatwm.diagnostics.splits``: ``train``, what the run 
 * the top-k Hessian eigenvalues of the split's dynamics loss w.r.t. the dynamics weights (the
   paper's Table 8: TD-MPC2's consistency loss, *not* multiplied by ``consistency_coef``;
   TWISTER's dynamics KL on the TSSM), by Hessian-vector products of the loss over all of the
-  split's batches, and beside it the spread of each batch's own lambda_max;
+  split's batches, and beside it the spread of the own lambda_max of some of its batches;
 * optionally its eigenvalue density by stochastic Lanczos quadrature (with a plot).
 
 And the computable terms of the paper's Theorem 1 (TD-MPC2), on fresh greedy episodes of the
@@ -74,8 +74,11 @@ def _loss_description(agent_name: str, cfg: Any) -> str:
     return "TWISTER's dynamics KL (posterior modes held fixed, no free nats) w.r.t. the TSSM weights"
 
 
-def split_curvature(agent: Any, split: Split, k: int, max_iter: int, seed: int, slq: bool) -> dict[str, Any]:
-    """lambda_max (top ``k``) of the split's weighted loss, each batch's own lambda_max, the loss."""
+def split_curvature(
+    agent: Any, split: Split, k: int, max_iter: int, seed: int, slq: bool, spread_batches: int = 8
+) -> dict[str, Any]:
+    """lambda_max (top ``k``) of the split's weighted loss, the loss, and the own lambda_max of
+    ``spread_batches`` of its batches, evenly spaced over it (all of them if it has fewer)."""
     parts = [agent.dynamics_loss(b) for b in split.batches]
     params = param_list(parts[0][1])
     total = sum(split.weights)
@@ -85,7 +88,8 @@ def split_curvature(agent: Any, split: Split, k: int, max_iter: int, seed: int, 
         return sum(c * fn() for c, (fn, _, _) in zip(shares, parts))
 
     top = hessian_top_eigenvalues(loss, params, k=k, max_iter=max_iter, seed=seed)
-    per_batch = [hessian_top_eigenvalues(fn, params, k=1, max_iter=max_iter, seed=seed)[0] for fn, _, _ in parts]
+    chosen = sorted({round(i * (len(parts) - 1) / max(spread_batches - 1, 1)) for i in range(spread_batches)})
+    per_batch = [hessian_top_eigenvalues(parts[i][0], params, k=1, max_iter=max_iter, seed=seed)[0] for i in chosen]
     with torch.no_grad():
         value = float(loss())
     out: dict[str, Any] = {
@@ -96,6 +100,7 @@ def split_curvature(agent: Any, split: Split, k: int, max_iter: int, seed: int, 
         "hessian_top_eigenvalues": top,
         "lambda_max": top[0],
         "per_batch_lambda_max": per_batch,
+        "spread_batches": chosen,
         "per_batch_spread": {
             "mean": float(np.mean(per_batch)),
             "std": float(np.std(per_batch, ddof=1)) if len(per_batch) > 1 else None,
@@ -177,12 +182,15 @@ def diagnose_run(
     slq: bool = False,
     theorem_episodes: int = 1,
     seed: int = 0,
+    spread_batches: int = 8,
 ) -> dict[str, Any]:
     """Diagnose ``run_dir`` on ``splits``; ``common`` is the folder of the common datasets (one
     file per task, collected there with ``common_episodes`` and ``common_seed`` when missing)."""
     bad = [s for s in splits if s not in SPLITS]
     if bad or not splits:
         raise ValueError(f"splits must be some of {list(SPLITS)}, got {list(splits)}")
+    if not (isinstance(spread_batches, int) and spread_batches >= 1):
+        raise ValueError(f"spread_batches must be an integer >= 1, got {spread_batches!r}")
     if "common" in splits and common is None:
         raise ValueError("the common split needs the folder of the common datasets (--common DIR)")
     state = checkpoint.load(run_dir / checkpoint.CHECKPOINT)
@@ -220,10 +228,12 @@ def diagnose_run(
                 if "episodes" not in state["buffer"]:
                     raise ValueError(f"the common split is defined for episode replays (TD-MPC2), not {saved['agent']}")
                 split = common_split(data, cfg.horizon, cfg.batch_size, path)
-            result["splits"][name] = split_curvature(agent, split, k, max_iter, seed, slq)
+            result["splits"][name] = split_curvature(agent, split, k, max_iter, seed, slq, spread_batches)
             if slq:
                 _plot_density(run_dir / f"hessian_density_{name}.png", result["splits"][name]["slq"], cfg.task, name)
-        if theorem_episodes > 0 and "episodes" in state["buffer"]:
+        if theorem_episodes > 0 and "episodes" not in state["buffer"]:
+            result["theorem1_not_computed"] = f"Theorem 1's terms are computed for TD-MPC2 runs, not {saved['agent']}"
+        elif theorem_episodes > 0:
             wanted = sorted({float(cfg.sam.rho), *radii})
             result["theorem1"] = theorem_terms(agent, env, cfg, theorem_episodes, wanted, seed)
     finally:
