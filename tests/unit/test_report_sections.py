@@ -121,6 +121,9 @@ def test_sections_say_what_is_missing_and_stay_silent_without_data(tmp_path: Pat
     assert radius_section(records, None) == attachment_section(records) == ""
     assert value_error_section(records, None) == overhead_section(records, "tdmpc2_sam", "tdmpc2") == ""
     assert "No run has diagnostics yet" in hessian_section(records)
+    # one measured by the instrument before the named splits is not compared with anything
+    (d / "diagnostics.json").write_text(json.dumps({"lambda_max_mean": 1.0, "r1": {"mean": 0.1}, "step": 1000}))
+    assert "1 run(s) have a diagnostics.json from before the named splits" in hessian_section(records)
 
 
 def test_report_command_writes_every_section_and_figure(runs: Path, tmp_path: Path) -> None:

@@ -207,12 +207,13 @@ def hessian_section(records: list[RunRecord], treated: str = "tdmpc2_sam", contr
         found[(r.task, r.method, float(r.sam.get("rho") or 0.0))].append((r, d))
     lines = ["## Top Hessian eigenvalue of the dynamics loss", ""]
     if not found:
-        lines.append(f"No run has diagnostics yet ({missing} without): run `flatwm diagnose` on the runs first.")
-        if old:
-            lines.append(
-                f"{old} run(s) have a diagnostics.json from before the named splits (no comparable data): "
-                "run `flatwm diagnose` on their checkpoints again."
-            )
+        lines.append(
+            f"No run has comparable diagnostics: {old} run(s) have a diagnostics.json from before the named splits "
+            "(measured on each run's own end-of-run replay), to be measured again with `flatwm diagnose` on their "
+            f"checkpoints; {missing} have none."
+            if old
+            else f"No run has diagnostics yet ({missing} without): run `flatwm diagnose` on the runs first."
+        )
         return "\n".join(lines) + "\n"
     loss = next(iter(found.values()))[0][1]["loss"]
     lines += [
