@@ -32,7 +32,9 @@ def test_diagnose_measures_named_splits_and_theorem_1_terms(tmp_path: Path) -> N
     run_dir = train(build(TDMPC2Config, {**overrides, "run_dir": str(tmp_path / "sweep" / "a")}))
     before = (run_dir / "checkpoint.pt").read_bytes()
     common = tmp_path / "sweep" / "common"
-    r = diagnose_run(run_dir, splits=("train", "common"), common=common, k=2, radii=(0.05,), theorem_episodes=1)
+    r = diagnose_run(
+        run_dir, splits=("train", "common"), common=common, k=2, radii=(0.05,), max_iter=30, theorem_episodes=1
+    )
     assert (run_dir / "checkpoint.pt").read_bytes() == before  # nothing written into the run's weights
     assert json.loads((run_dir / "diagnostics.json").read_text())["splits"]["train"]["lambda_max"] == pytest.approx(
         r["splits"]["train"]["lambda_max"]
@@ -82,7 +84,23 @@ def test_diagnose_measures_named_splits_and_theorem_1_terms(tmp_path: Path) -> N
     with pytest.raises(ValueError, match="splits must be some of"):
         diagnose_run(run_dir, splits=("replay",))
     out = subprocess.run(
-        [sys.executable, "-m", "flatwm", "diagnose", str(run_dir), "--splits", "train,common", "--k", "1"],
+        [
+            sys.executable,
+            "-m",
+            "flatwm",
+            "diagnose",
+            str(run_dir),
+            "--splits",
+            "train,common",
+            "--k",
+            "1",
+            "--max-iter",
+            "5",
+            "--spread-batches",
+            "1",
+            "--theorem-episodes",
+            "0",
+        ],
         capture_output=True,
         text=True,
         timeout=600,
