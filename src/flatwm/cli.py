@@ -234,10 +234,15 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
             else f"{'-':>9s} {'-':>13s} {'-':>11s}"
         )
         print(f"{str(run_dir)[-50:]:50s} {lams} {terms}")
+    theorem = (
+        f"; L-hat, R1 and |V - V-hat| on {args.theorem_episodes} fresh greedy episode(s): Theorem 1's computable "
+        "part, Omega omitted, not a bound"
+        if args.theorem_episodes > 0
+        else ""
+    )
     print(
-        f"wrote {OUTPUT} in {len(runs)} run director{'y' if len(runs) == 1 else 'ies'} (splits: {', '.join(splits)}; "
-        f"L-hat, R1 and |V - V-hat| on {args.theorem_episodes} fresh greedy episode(s): the computable part of "
-        f"Theorem 1, Omega omitted, not a bound; the split names accepted: {', '.join(SPLITS)})"
+        f"wrote {OUTPUT} in {len(runs)} run director{'y' if len(runs) == 1 else 'ies'} "
+        f"(splits: {', '.join(splits)}, of {', '.join(SPLITS)}{theorem})"
     )
     return 0
 

@@ -61,6 +61,9 @@ def test_the_train_split_weights_each_window_by_the_updates_that_could_draw_it()
     assert torch.equal(split.batches[4]["action"][:, 0], ep["action"][9:12])
     with pytest.raises(ValueError, match="gives 44 updates up to step 44 but the agent made 45"):
         train_split(cfg, _checkpoint(unfiled=5, updates=45), episode_length=20)
+    seeding = SimpleNamespace(horizon=3, batch_size=8, seed_steps=100)
+    with pytest.raises(ValueError, match="no update has drawn from the replay yet"):
+        train_split(seeding, _checkpoint(unfiled=5, updates=0), episode_length=20)
 
 
 def test_the_last_episode_of_a_cpu_mini_schedule_weighs_what_its_one_update_drew() -> None:

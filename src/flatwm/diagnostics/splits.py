@@ -100,6 +100,8 @@ def train_split(cfg: Any, state: dict[str, Any], episode_length: int) -> Split:
     if "episodes" not in buffer:
         return _stream_train_split(cfg, buffer)
     episodes = list(buffer["episodes"])
+    if not episodes:
+        raise ValueError("the checkpoint's replay holds no episode: there is nothing the run trained on")
     lengths = [int(ep["obs"].shape[0]) - 1 for ep in episodes]
     loop = state["loop"]
     last_step = int(loop["step"]) - 1
@@ -120,9 +122,11 @@ def train_split(cfg: Any, state: dict[str, Any], episode_length: int) -> Split:
         for b in episode_batches(ep, cfg.horizon, cfg.batch_size):
             batches.append(b)
             weights.append(d * b["action"].shape[1])
-    if not batches:
-        raise ValueError("the checkpoint's replay holds no episode: there is nothing the run trained on")
     keep = [i for i, w in enumerate(weights) if w > 0]
+    if not keep:
+        raise ValueError(
+            f"no update has drawn from the replay yet (checkpoint at step {last_step + 1}, updates from step {seeding})"
+        )
     return Split(
         "train",
         "every window of the checkpoint's replay, weighted by the expected draws of the run's updates",
