@@ -155,7 +155,13 @@ def test_diagnose_a_twister_run(tmp_path: Path) -> None:
     assert (run_dir / OUTPUT).exists()
     split = result["splits"]["train"]
     top = split["hessian_top_eigenvalues"]
-    assert len(top) == 2 and top[0] >= top[1] and len(split["per_batch_lambda_max"]) == split["batches"] == 1
+    # consecutive windows of seq_len 16 from the replay's steps, 4 to a batch: 5 windows, 2 batches
+    windows = (60 + PREFILL_STEPS + 1) // 16
+    assert (
+        len(top) == 2
+        and top[0] >= top[1]
+        and len(split["per_batch_lambda_max"]) == split["batches"] == -(-windows // 4)
+    )
     # the entries in the replay (the prefill's steps, the trained steps, the reset), the mean KL on them
     assert split["steps"] == 60 + PREFILL_STEPS + 1 and split["loss"] > 0
     assert "TD-MPC2 runs, not twister" in result["theorem1_not_computed"]
