@@ -8,6 +8,7 @@ flatwm describe agent=tdmpc2 task=dmc/dog-run model_size=5
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import os
 import platform
@@ -41,9 +42,17 @@ def _agent_help(overrides: Sequence[str]) -> str:
 
 
 def cmd_train(overrides: Sequence[str]) -> int:
-    from flatwm.train.run import train
+    from flatwm.train import checkpoint
+    from flatwm.train.run import run_dir_of, train
 
-    run_dir = train(_config(overrides))
+    cfg = _config(overrides)
+    try:
+        run_dir = train(cfg)
+    except KeyboardInterrupt:
+        path = run_dir_of(cfg) / checkpoint.CHECKPOINT
+        kept = f"its last checkpoint, {path}, is kept" if path.exists() else "it had no checkpoint yet"
+        print(f"flatwm train: interrupted; {kept}: continue it with resume=true", file=sys.stderr)
+        return 130
     print(f"run finished: {run_dir}")
     return 0
 
@@ -108,6 +117,8 @@ BENCH_KEYS = {
     "twister": {"task", "presets", "repeats", "warmup", "threads", "device", "rho"},
 }
 
+BENCH_MINIMA = {"repeats": 1, "warmup": 0, "threads": 1, "batch_size": 1, "model_size": 1}
+
 
 def cmd_render(overrides: Sequence[str]) -> int:
     import numpy as np
@@ -154,6 +165,13 @@ def cmd_bench(overrides: Sequence[str]) -> int:
         raise ConfigError(f"flatwm bench {what} takes {sorted(BENCH_KEYS[what])} and out=PATH, got {sorted(bad)}")
     if "presets" in values:
         values["presets"] = tuple(str(values["presets"]).split(","))
+    defaults = inspect.signature(getattr(bench, f"bench_{what}")).parameters
+    for key, value in values.items():
+        kind = type(defaults[key].default)  # each bench argument has the type of its default
+        if isinstance(value, bool) != (kind is bool) or not isinstance(value, (int, float) if kind is float else kind):
+            raise ConfigError(f"bench {what}: {key} must be of type {kind.__name__}, got {value!r}")
+        if key in BENCH_MINIMA and value < BENCH_MINIMA[key]:
+            raise ConfigError(f"bench {what}: {key} must be >= {BENCH_MINIMA[key]}, got {value!r}")
     result = getattr(bench, f"bench_{what}")(**values)
     text = json.dumps(result, indent=2)
     if out:
@@ -367,6 +385,6 @@ def _dispatch(argv: Sequence[str] | None) -> int:
         return 0
     try:
         return COMMANDS[args.command][0](args.overrides)
-    except (ConfigError, ValueError, KeyError, FileNotFoundError, FileExistsError, ImportError) as err:
+    except (ConfigError, ValueError, KeyError, OSError, ImportError) as err:  # OSError: unwritable, vanished
         print(f"flatwm {args.command}: error: {err}", file=sys.stderr)
         return 2

@@ -10,9 +10,10 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import json
+import math
 import typing
-from collections.abc import Iterable, Mapping, Sequence
-from typing import Any, TypeVar
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from typing import Any, ClassVar, TypeVar
 
 from omegaconf import OmegaConf
 from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
@@ -117,19 +118,50 @@ def from_dict(cls: type[T], data: Mapping[str, Any]) -> T:
     return build(cls, flat)
 
 
-def help_lines(cls: type, prefix: str = "") -> list[str]:
-    """``key (type, default): help`` for every field, nested sections flattened with dots."""
+def help_lines(cls: type, prefix: str = "", defaults: Any = None) -> list[str]:
+    """``key (type, default): help`` for every field, nested sections flattened with dots. The defaults
+    shown are the declared ones (before ``__post_init__`` resolves -1 and the like); a section's come
+    from its parent's field (``TDMPC2Config.sam`` declares ``rho=-1``, not SAMConfig's 0)."""
     lines = []
-    instance = cls()
     for f, (name, kind) in zip(dataclasses.fields(cls), _sections(cls)):
+        if defaults is not None:
+            default = getattr(defaults, name)
+        else:
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
         if dataclasses.is_dataclass(kind):
-            lines += help_lines(kind, prefix + name + ".")
+            lines += help_lines(kind, prefix + name + ".", default)
             continue
         kind_name = getattr(kind, "__name__", str(kind))
-        lines.append(
-            f"  {prefix + name} ({kind_name}, default {getattr(instance, name)!r}): {f.metadata.get('help', '')}"
-        )
+        lines.append(f"  {prefix + name} ({kind_name}, default {default!r}): {f.metadata.get('help', '')}")
     return lines
+
+
+# a range rule: (accepts the value, what is accepted, in words)
+Rule = tuple[Callable[[Any], bool], str]
+
+
+def at_least(low: float) -> Rule:
+    return (lambda v: v >= low, f">= {low}")
+
+
+def above(low: float) -> Rule:
+    return (lambda v: v > low, f"> {low}")
+
+
+def within(low: float, high: float) -> Rule:
+    return (lambda v: low <= v <= high, f"in [{low}, {high}]")
+
+
+def at_least_or_auto(low: int) -> Rule:
+    return (lambda v: v == -1 or v >= low, f">= {low}, or -1 (the default)")
+
+
+def check_ranges(cfg: Any, rules: Mapping[str, Rule]) -> None:
+    """Refuse the first key whose value breaks its rule; floats must be finite."""
+    for key, (accepts, accepted) in rules.items():
+        value = getattr(cfg, key)
+        if (isinstance(value, float) and not math.isfinite(value)) or not accepts(value):
+            raise ConfigError(f"{key} must be {accepted}, got {value!r}")
 
 
 def choose(name: str, value: str, allowed: Sequence[str]) -> str:
@@ -172,3 +204,34 @@ class RunConfig:
     enable_wandb: bool = option(False, "also log to Weights & Biases (needs wandb installed)")
     wandb_project: str = option("flatwm", "W&B project")
     wandb_entity: str = option("", "W&B entity (team or user); empty: your default")
+    divergence_guard: float = option(
+        1e3,  # TD-MPC2's losses stay below ~10; lr=1e4 sends them past 1e3 by the second update
+        "stop the run when a loss is not finite or its size exceeds this (the last checkpoint is kept); "
+        "0: stop only on non-finite losses",
+    )
+
+    # the suites (task prefixes) the agent can train on
+    SUITES: ClassVar[tuple[str, ...]] = ()
+
+    def __post_init__(self) -> None:
+        check_ranges(
+            self,
+            {
+                "seed": within(0, 2**32 - 1),
+                "steps": at_least(1),
+                "eval_freq": at_least(1),
+                "eval_episodes": at_least(1),
+                "checkpoint_freq": at_least(0),
+                "threads": at_least(0),
+                "divergence_guard": at_least(0),
+            },
+        )
+        if not self.exp_name:
+            raise ConfigError("exp_name must not be empty (it names the default run directory)")
+        from flatwm.envs.registry import SUITES  # an unknown suite is refused when the task is made, with the nearest
+
+        suite = self.task.partition("/")[0]
+        if suite not in self.SUITES and suite in SUITES:
+            raise ConfigError(
+                f"agent={self.agent} trains on {', '.join(s + '/' for s in self.SUITES)} tasks, got task={self.task}"
+            )

@@ -14,13 +14,23 @@ import dataclasses
 import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from flatwm.config import ConfigError, RunConfig, choose, option
+from flatwm.config import (
+    ConfigError,
+    RunConfig,
+    above,
+    at_least,
+    at_least_or_auto,
+    check_ranges,
+    choose,
+    option,
+    within,
+)
 from flatwm.optim import SAMConfig, sam_loss
 from flatwm.planners.mppi import MPPIConfig, plan, two_heads
 from flatwm.train.seeding import replayed, torch_rng_snapshot
@@ -96,8 +106,40 @@ class TDMPC2Config(RunConfig):
     compile: bool = option(False, "torch.compile each network (worth it on GPUs; off by default on CPU)")
     # SAM
     sam: SAMConfig = option(SAMConfig(rho=-1.0), "SAM on one part of training (sam.rho=-1: the paper's radius)")
+    SUITES: ClassVar[tuple[str, ...]] = ("dmc", "gym", "humanoidbench")  # continuous actions
 
     def __post_init__(self) -> None:
+        super().__post_init__()
+        check_ranges(
+            self,
+            {
+                "batch_size": at_least(1),
+                **{f"{k}_coef": at_least(0) for k in ("reward", "value", "termination", "consistency", "entropy")},
+                "rho": within(0, 1),
+                "lr": above(0),
+                "enc_lr_scale": at_least(0),
+                "grad_clip_norm": above(0),
+                "tau": within(0, 1),
+                "discount_denom": above(0),
+                "discount_min": within(0, 1),
+                "discount_max": within(self.discount_min, 1),
+                "seed_steps": at_least_or_auto(1),
+                "iterations": at_least(1),
+                "num_samples": at_least(1),
+                "num_elites": at_least(1),
+                "num_pi_trajs": at_least(0),
+                "horizon": at_least(1),
+                "min_std": above(0),
+                "max_std": at_least(self.min_std),
+                "temperature": above(0),
+                "log_std_max": above(self.log_std_min),
+                "num_bins": at_least(2),
+                "vmax": above(self.vmin),
+                "dropout": (lambda v: 0 <= v < 1, "in [0, 1)"),
+                "simnorm_dim": at_least(1),
+                **{k: at_least_or_auto(1) for k in DIM_KEYS},
+            },
+        )
         if self.model_size not in MODEL_SIZES:
             raise ConfigError(f"model_size must be one of {sorted(MODEL_SIZES)}, got {self.model_size!r}")
         for key in DIM_KEYS:

@@ -24,14 +24,14 @@ import time
 from collections.abc import Callable, Mapping
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 from torch.func import functional_call
 
-from flatwm.config import ConfigError, RunConfig, choose, option
+from flatwm.config import ConfigError, RunConfig, above, at_least, check_ranges, choose, option, within
 from flatwm.nn.transformer import KVCache
 from flatwm.nn.twohot import TwoHot
 from flatwm.optim import SAMConfig, sam_loss
@@ -158,9 +158,33 @@ class TwisterConfig(RunConfig):
     sam: SAMConfig = option(
         SAMConfig(rho=-1.0, target="world_model"), "SAM on the world model (sam.rho=-1: the paper's 1e-3)"
     )
+    divergence_guard: float = option(
+        1e5,
+        "stop the run when a loss is not finite or its size exceeds this (the last checkpoint is kept; the image "
+        "loss sums 12,288 pixels); 0: stop only on non-finite losses",
+    )
+
+    SUITES: ClassVar[tuple[str, ...]] = ("atari",)  # pixels and discrete actions
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         choose("preset", self.preset, list(PRESETS))
+        check_ranges(
+            self,
+            {
+                "gamma": within(0, 1),
+                "lam": within(0, 1),
+                "return_norm_decay": within(0, 1),
+                "return_norm_limit": above(0),
+                "entropy_coef": at_least(0),
+                "slow_critic_decay": within(0, 1),
+                "slow_critic_scale": at_least(0),
+                **{f"{n}_{k}": above(0) for n in ("model", "actor", "critic") for k in ("lr", "eps", "clip")},
+                "buffer_size": at_least(1),
+                **{f"{k}_coef": at_least(0) for k in SCALES},
+                "dropout": (lambda v: 0 <= v < 1, "in [0, 1)"),
+            },
+        )
         for key in PRESET_KEYS:
             if getattr(self, key) == -1:
                 setattr(self, key, PRESETS[self.preset][key])

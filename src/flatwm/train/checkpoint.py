@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import pickle
 from pathlib import Path
 from typing import Any
 
@@ -11,13 +12,26 @@ import torch
 CHECKPOINT = "checkpoint.pt"
 
 
+class CheckpointError(ValueError, RuntimeError):
+    """A checkpoint that cannot be read (empty, truncated, corrupt, or not flatwm's). A RuntimeError
+    too, as torch's own read errors are, so that callers catching those still catch it."""
+
+
+# what every flatwm checkpoint holds
+KEYS = ("config", "agent", "loop")
+
+
 def save(path: Path, state: dict[str, Any]) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("wb") as f:
-        torch.save(state, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with tmp.open("wb") as f:
+            torch.save(state, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:  # an interrupt or a write error: the previous checkpoint stays, no torn file beside it
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def load(path: Path, mmap: bool = False) -> dict[str, Any]:
@@ -25,12 +39,22 @@ def load(path: Path, mmap: bool = False) -> dict[str, Any]:
     look at the counters of a checkpoint that holds a large replay buffer."""
     if not path.exists():
         raise FileNotFoundError(f"no checkpoint at {path}")
-    # our own files hold numpy RNG states and plain Python objects besides tensors
-    return torch.load(path, map_location="cpu", weights_only=False, mmap=mmap)
+    try:
+        # our own files hold numpy RNG states and plain Python objects besides tensors
+        state = torch.load(path, map_location="cpu", weights_only=False, mmap=mmap)
+    except (RuntimeError, EOFError, pickle.UnpicklingError, ValueError, AttributeError, ImportError) as err:
+        why = str(err).splitlines()[0].split(". ")[0]  # torch's messages run on for lines
+        raise CheckpointError(
+            f"cannot read checkpoint {path} ({path.stat().st_size} bytes; empty, truncated or corrupt): {why}"
+        ) from None
+    if not isinstance(state, dict) or any(k not in state for k in KEYS):
+        raise CheckpointError(f"{path} is not a flatwm checkpoint (it lacks {', '.join(KEYS)})")
+    return state
 
 
-# what a resumed run may change: how it runs, not what it computes
-FREE_KEYS = ("resume", "progress", "device", "threads", "enable_wandb", "save_video")
+# what a resumed run may change: how it runs, not what it computes; run_dir too, as the checkpoint
+# is found there, so that a run moved, copied or reached by another spelling of its path resumes
+FREE_KEYS = ("resume", "progress", "device", "threads", "enable_wandb", "save_video", "run_dir", "divergence_guard")
 
 
 def refuse_changed_config(saved: dict[str, Any], given: dict[str, Any], defaults: dict[str, Any]) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -33,22 +34,23 @@ class CSVLog:
         if new or not self.path.exists():
             old = self.rows()
             self.columns += new
-            with self.path.open("w", newline="") as f:
-                writer = csv.DictWriter(f, self.columns, restval="")
-                writer.writeheader()
-                writer.writerows(old)
+            self._rewrite(old)
         with self.path.open("a", newline="") as f:
             csv.DictWriter(f, self.columns, restval="").writerow({k: _plain(v) for k, v in row.items()})
 
     def truncate(self, n: int) -> None:
         """Keep the first ``n`` rows (a resumed run drops what came after its checkpoint)."""
-        rows = self.rows()[:n]
-        if not self.columns:
-            return
-        with self.path.open("w", newline="") as f:
+        if self.columns:
+            self._rewrite(self.rows()[:n])
+
+    def _rewrite(self, rows: list[dict[str, str]]) -> None:
+        """The header and ``rows``, through a temporary file: an interrupt mid-write loses no row."""
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        with tmp.open("w", newline="") as f:
             writer = csv.DictWriter(f, self.columns, restval="")
             writer.writeheader()
             writer.writerows(rows)
+        os.replace(tmp, self.path)
 
 
 def _plain(v: Any) -> Any:

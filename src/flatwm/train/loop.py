@@ -11,6 +11,7 @@ the environment's). A resumed run truncates its CSV logs to what they held at th
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import platform
@@ -188,6 +189,29 @@ def open_logger(cfg: Any, run_dir: Path) -> RunLogger:
     return RunLogger(run_dir, wandb, resume=cfg.resume)
 
 
+class DivergedError(ValueError):
+    """Training produced a non-finite or exploding loss."""
+
+
+def check_divergence(trainer: Any, metrics: dict[str, float]) -> None:
+    """Stop a training loop (``Trainer`` or ``StreamTrainer``) whose update returned a non-finite metric
+    or a loss beyond ``cfg.divergence_guard``, before it checkpoints the diverged weights."""
+    guard = trainer.cfg.divergence_guard
+    for key, value in metrics.items():
+        if math.isfinite(value) and not (guard > 0 and key.endswith("_loss") and abs(value) > guard):
+            continue
+        why = "not finite" if not math.isfinite(value) else f"beyond divergence_guard={guard:g}"
+        kept = (
+            f"the last checkpoint, {trainer.checkpoint_path}, is kept"
+            if trainer.checkpoint_path.exists()
+            else "no checkpoint had been written"
+        )
+        raise DivergedError(
+            f"training diverged at step {trainer.state.step}: {key}={value:.4g} ({why}); {kept}. "
+            "Lower the learning rate, or set divergence_guard (0: stop only on non-finite values)"
+        )
+
+
 def save_loop(trainer: Any) -> None:
     """Checkpoint a training loop (``Trainer`` or ``StreamTrainer``): agent, replay, the loop's
     state, every random generator and the log lengths, so that a resume continues bit for bit."""
@@ -244,10 +268,14 @@ class Trainer:
         self.buffer = EpisodeBuffer(capacity, cfg.horizon, cfg.batch_size)
         self.rng = np.random.default_rng(cfg.seed)
         self.state = LoopState(next_checkpoint=cfg.checkpoint_freq)
-        self.logger = open_logger(cfg, run_dir)
         self._started = time.perf_counter()
 
     # ---- checkpoints ----------------------------------------------------------------------
+
+    @functools.cached_property
+    def logger(self) -> RunLogger:
+        """Opened on first use, so that building a trainer (which checks its config) writes nothing."""
+        return open_logger(self.cfg, self.run_dir)
 
     @property
     def checkpoint_path(self) -> Path:
@@ -330,6 +358,7 @@ class Trainer:
                 if s.step >= self.seed_steps:
                     for _ in range(self.seed_steps if s.step == self.seed_steps else 1):
                         s.train_metrics = self.agent.update(self.buffer.sample(self.rng))
+                        check_divergence(self, s.train_metrics)
                 s.step += 1
                 if s.step <= cfg.steps:
                     bar.update(1)

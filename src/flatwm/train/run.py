@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import json
+import shutil
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from flatwm.agents import agent_module
+from flatwm.config import to_dict
 from flatwm.envs import make
 from flatwm.train import checkpoint
 from flatwm.train.allocator import keep_freed_memory
+from flatwm.train.lock import hold_run_lock
 from flatwm.train.loop import write_run_files
 from flatwm.train.seeding import set_seed
 from flatwm.train.video import check_can_record
@@ -48,27 +52,74 @@ def run_dir_of(cfg: Any) -> Path:
     return Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
 
 
+# what a run writes in its directory besides the checkpoint: cleared when a run that died before
+# its first checkpoint starts again (never anything else: the directory may hold the user's files)
+RUN_FILES = ("config.json", "meta.json", "eval.csv", "train.csv", "value_error.csv", checkpoint.CHECKPOINT + ".tmp")
+RUN_DIRS = ("tensorboard", "videos")
+
+
+def plan_start(cfg: Any, run_dir: Path) -> str:
+    """How ``train`` starts in ``run_dir``: ``fresh``, ``resume`` (from its checkpoint) or ``restart``
+    (a run with the same config died before its first checkpoint: start it again from step 0)."""
+    has_checkpoint = (run_dir / checkpoint.CHECKPOINT).exists()
+    if has_checkpoint:
+        if not cfg.resume:
+            raise FileExistsError(
+                f"{run_dir} already holds a run; pass resume=true to continue it, or choose another run_dir or exp_name"
+            )
+        return "resume"
+    saved = run_dir / "config.json"
+    if not saved.exists():
+        if cfg.resume:
+            raise FileNotFoundError(
+                f"resume=true but {run_dir} holds no run (no {checkpoint.CHECKPOINT}, no config.json)"
+            )
+        return "fresh"
+    if not cfg.resume:
+        if (run_dir / "eval.csv").exists():
+            raise FileExistsError(
+                f"{run_dir} holds a run that stopped before its first checkpoint; pass resume=true to start it "
+                "again from step 0, or choose another run_dir or exp_name"
+            )
+        return "restart"  # it died before logging anything: its files go, as with resume=true
+    try:
+        saved_config = json.loads(saved.read_text())
+    except (OSError, ValueError) as err:
+        raise ValueError(f"cannot read {saved}: {err}") from None
+    checkpoint.refuse_changed_config(saved_config, to_dict(cfg), to_dict(type(cfg)()))
+    return "restart"
+
+
+def _clear_run_files(run_dir: Path) -> None:
+    for name in RUN_FILES:
+        (run_dir / name).unlink(missing_ok=True)
+    for name in RUN_DIRS:
+        if (run_dir / name).is_dir():
+            shutil.rmtree(run_dir / name)
+
+
 def train(cfg: Any) -> Path:
-    """Train (or, with ``resume=true``, continue) the run described by ``cfg``; returns its directory."""
+    """Train (or, with ``resume=true``, continue) the run described by ``cfg``; returns its directory.
+    Everything that can be checked is checked before the directory is touched; the run then holds
+    the directory's lock (see :mod:`flatwm.train.lock`) until it ends."""
     run_dir = run_dir_of(cfg)
-    has_run = (run_dir / checkpoint.CHECKPOINT).exists() or (run_dir / "eval.csv").exists()
-    if has_run and not cfg.resume:
-        raise FileExistsError(
-            f"{run_dir} already holds a run; pass resume=true to continue it, or choose another run_dir or exp_name"
-        )
-    if cfg.resume and not (run_dir / checkpoint.CHECKPOINT).exists():
-        raise FileNotFoundError(f"resume=true but {run_dir / checkpoint.CHECKPOINT} does not exist")
+    plan_start(cfg, run_dir)  # refuse early, before the environment is built
     env, agent, device = setup(cfg)
     try:
         if cfg.save_video:
-            check_can_record(env)  # before anything is written
+            check_can_record(env)
         module = agent_module(cfg.agent)
-        if not cfg.resume:
-            write_run_files(run_dir, cfg, device, {"description": module.describe(cfg, env, agent)})
-        trainer = module.make_trainer(cfg, env, agent, run_dir, device)
-        if cfg.resume:
-            trainer.restore()
-        trainer.train()
+        trainer = module.make_trainer(cfg, env, agent, run_dir, device)  # checks the config against the task
+        with hold_run_lock(run_dir):
+            start = plan_start(cfg, run_dir)  # again: another process may have written it meanwhile
+            if start == "restart":
+                print(f"{run_dir}: the run stopped before its first checkpoint; starting it again from step 0")
+                _clear_run_files(run_dir)
+            if start == "resume":
+                trainer.restore()
+            else:
+                write_run_files(run_dir, cfg, device, {"description": module.describe(cfg, env, agent)})
+            trainer.train()
     finally:
         env.close()
     return run_dir

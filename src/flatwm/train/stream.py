@@ -12,6 +12,7 @@ random generator and the emulator's state.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,7 +24,8 @@ from torch import Tensor
 
 from flatwm.buffers import StreamBuffer
 from flatwm.train import checkpoint
-from flatwm.train.loop import evaluate_and_log, open_logger, restore_loop, save_loop
+from flatwm.train.logging import RunLogger
+from flatwm.train.loop import check_divergence, evaluate_and_log, open_logger, restore_loop, save_loop
 
 
 @dataclass
@@ -50,8 +52,12 @@ class StreamTrainer:
         self.buffer = StreamBuffer(capacity, cfg.seq_len, tuple(env.obs_shape), env.action_dim)
         self.rng = np.random.default_rng(cfg.seed)
         self.state = StreamState(next_checkpoint=cfg.checkpoint_freq)
-        self.logger = open_logger(cfg, run_dir)
         self._started = time.perf_counter()
+
+    @functools.cached_property
+    def logger(self) -> RunLogger:
+        """Opened on first use, so that building a trainer (which checks its config) writes nothing."""
+        return open_logger(self.cfg, self.run_dir)
 
     @property
     def checkpoint_path(self) -> Path:
@@ -131,6 +137,7 @@ class StreamTrainer:
                 if self.buffer.windows >= cfg.prefill:
                     for _ in range(cfg.train_ratio):
                         s.train_metrics = self.agent.update(self.buffer.sample(self.rng, cfg.batch_size))
+                        check_divergence(self, s.train_metrics)
                 if s.step >= cfg.steps:
                     s.done = True  # the run ends mid-episode: log that episode as it stands
             s.complete = True
