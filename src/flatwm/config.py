@@ -232,6 +232,7 @@ class RunConfig:
 
         suite = self.task.partition("/")[0]
         if suite not in self.SUITES and suite in SUITES:
+            form = {f.name: f for f in dataclasses.fields(self)}["task"].metadata["help"]
             raise ConfigError(
-                f"agent={self.agent} trains on {', '.join(s + '/' for s in self.SUITES)} tasks, got task={self.task}"
+                f"agent={self.agent} trains on {', '.join(s + '/' for s in self.SUITES)} tasks ({form}), got task={self.task}"
             )

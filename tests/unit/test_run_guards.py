@@ -81,7 +81,7 @@ BAD_VALUES = [
     (
         TDMPC2Config,
         {"task": "atari/Pong"},
-        "agent=tdmpc2 trains on dmc/, gym/, humanoidbench/ tasks, got task=atari/Pong",
+        "agent=tdmpc2 trains on dmc/, gym/, humanoidbench/ tasks .*, got task=atari/Pong",
     ),
     (TwisterConfig, {"task": "dmc/walker-walk"}, "agent=twister trains on atari/ tasks"),
     (TwisterConfig, {"task": "gym/Pendulum-v1"}, "agent=twister trains on atari/ tasks"),

@@ -90,7 +90,8 @@ def plan_start(cfg: Any, run_dir: Path) -> str:
     return "restart"
 
 
-def _clear_run_files(run_dir: Path) -> None:
+def clear_run_files(run_dir: Path) -> None:
+    """Remove what a run writes besides its checkpoint (``RUN_FILES``, ``RUN_DIRS``) and nothing else."""
     for name in RUN_FILES:
         (run_dir / name).unlink(missing_ok=True)
     for name in RUN_DIRS:
@@ -114,7 +115,7 @@ def train(cfg: Any) -> Path:
             start = plan_start(cfg, run_dir)  # again: another process may have written it meanwhile
             if start == "restart":
                 print(f"{run_dir}: the run stopped before its first checkpoint; starting it again from step 0")
-                _clear_run_files(run_dir)
+                clear_run_files(run_dir)
             if start == "resume":
                 trainer.restore()
             else:
