@@ -49,9 +49,14 @@ def cmd_train(overrides: Sequence[str]) -> int:
     try:
         run_dir = train(cfg)
     except KeyboardInterrupt:
-        path = run_dir_of(cfg) / checkpoint.CHECKPOINT
-        kept = f"its last checkpoint, {path}, is kept" if path.exists() else "it had no checkpoint yet"
-        print(f"flatwm train: interrupted; {kept}: continue it with resume=true", file=sys.stderr)
+        run_dir = run_dir_of(cfg)
+        if (run_dir / checkpoint.CHECKPOINT).exists():
+            left = f"its last checkpoint, {run_dir / checkpoint.CHECKPOINT}, is kept: continue it with resume=true"
+        elif (run_dir / "config.json").exists():
+            left = "it had no checkpoint yet: resume=true starts it again from step 0"
+        else:
+            left = "nothing was written"
+        print(f"flatwm train: interrupted; {left}", file=sys.stderr)
         return 130
     print(f"run finished: {run_dir}")
     return 0
