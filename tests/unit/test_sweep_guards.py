@@ -15,7 +15,7 @@ from flatwm.cli import main
 from flatwm.config import ConfigError
 from flatwm.experiments import expand, load_spec
 from flatwm.experiments.local import examine, run_local, summary
-from flatwm.experiments.lock import RUN_LOCK_FILE, lock_held
+from flatwm.train.lock import LOCK, run_lock_held
 
 SPEC = {
     "name": "guards",
@@ -36,7 +36,7 @@ def snapshot(root: Path) -> dict[str, tuple[int, bytes]]:
 def held_lock(run_dir: Path) -> Iterator[None]:
     """The lock a training process holds on its run directory, taken here as another writer would."""
     run_dir.mkdir(parents=True, exist_ok=True)
-    fd = os.open(run_dir / RUN_LOCK_FILE, os.O_RDWR | os.O_CREAT)
+    fd = os.open(run_dir / LOCK, os.O_RDWR | os.O_CREAT)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         yield
@@ -51,19 +51,19 @@ def write_spec(path: Path, spec: dict) -> Path:
 
 def test_a_run_whose_lock_is_held_is_never_started(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     (run,) = expand(SPEC, tmp_path)
-    assert not lock_held(run.run_dir) and examine(run.run_dir)[0] == "new"
+    assert not run_lock_held(run.run_dir) and examine(run.run_dir)[0] == "new"
     with held_lock(run.run_dir):
-        assert lock_held(run.run_dir)
+        assert run_lock_held(run.run_dir)
         before = snapshot(run.run_dir)
         (outcome,) = run_local([run], workers=1, threads_per_run=1)
-        assert outcome.status == "locked" and RUN_LOCK_FILE in outcome.error
+        assert outcome.status == "locked" and LOCK in outcome.error
         assert snapshot(run.run_dir) == before  # nothing trained, nothing written into the run
         assert json.loads((tmp_path / "guards" / "status.json").read_text())[0]["status"] == "locked"
         assert summary([outcome])[1] == 1
         spec = write_spec(tmp_path / "guards.json", SPEC)
         assert main(["sweep", str(spec), "--dry-run", "--out", str(tmp_path)]) == 0
         assert " locked " in capsys.readouterr().out
-    assert not lock_held(run.run_dir)  # the OS dropped it with the descriptor: no stale lock
+    assert not run_lock_held(run.run_dir)  # the OS dropped it with the descriptor: no stale lock
     assert examine(run.run_dir)[0] == "new"
 
 

@@ -32,9 +32,9 @@ from multiprocessing.connection import wait as wait_any
 from pathlib import Path
 from typing import Any
 
-from flatwm.experiments.lock import RUN_LOCK_FILE, lock_held
 from flatwm.experiments.spec import Run
 from flatwm.train import checkpoint
+from flatwm.train.lock import LOCK, run_lock_held
 
 STATUS_FILE = "status.json"
 # what torch.load raises on an empty, torn or foreign file
@@ -58,8 +58,8 @@ def examine(run_dir: Path) -> tuple[str, str]:
     """The run's state and, for a run that must not be started, why: ``complete``,
     ``resumable`` (a checkpoint to continue from), ``failed``, ``new``, ``locked`` (another
     process holds its lock) or ``unreadable`` (a checkpoint that cannot be loaded; kept)."""
-    if lock_held(run_dir):
-        return "locked", f"another process holds {run_dir / RUN_LOCK_FILE}"
+    if run_lock_held(run_dir):
+        return "locked", f"another process holds {run_dir / LOCK}"
     path = run_dir / checkpoint.CHECKPOINT
     if path.exists():
         try:
@@ -80,7 +80,7 @@ def run_state(run_dir: Path) -> str:
 
 def execute(run: Run, retries: int) -> Outcome:
     """One run, in the current process, with up to ``retries`` further attempts."""
-    from flatwm.train.run import train
+    from flatwm.train.run import clear_run_files, train
 
     start = time.perf_counter()
     error = ""
@@ -93,7 +93,7 @@ def execute(run: Run, retries: int) -> Outcome:
         cfg = run.config()
         cfg.resume = state == "resumable"
         if state in ("new", "failed") and run.run_dir.exists():
-            _clear_partial(run.run_dir)
+            clear_run_files(run.run_dir)  # it died before its first checkpoint: nothing to resume
         try:
             train(cfg)
         except Exception:  # noqa: BLE001 - isolate the run, record why, let the others go on
@@ -104,12 +104,6 @@ def execute(run: Run, retries: int) -> Outcome:
         (run.run_dir / "failure.txt").unlink(missing_ok=True)
         return Outcome(run, "complete", time.perf_counter() - start, attempts=attempt + 1)
     return Outcome(run, "failed", time.perf_counter() - start, error=error, attempts=retries + 1)
-
-
-def _clear_partial(run_dir: Path) -> None:
-    """Logs of a run that died before its first checkpoint: nothing to resume, so start clean."""
-    for name in ("eval.csv", "train.csv", "value_error.csv", "config.json", "meta.json"):
-        (run_dir / name).unlink(missing_ok=True)
 
 
 def last_step(run_dir: Path) -> int:
