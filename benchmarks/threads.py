@@ -5,8 +5,9 @@ core taken by a busy process: medians of update() and act(), each policy in a fr
 
     python benchmarks/threads.py [--repeats 15]
 
-flatwm's own default (``OMP_WAIT_POLICY=PASSIVE`` unless the caller set OMP_WAIT_POLICY or
-GOMP_SPINCOUNT) is the ``flatwm`` row: it is what `flatwm ...` and every sweep worker get.
+flatwm sets no policy: measured here, PASSIVE was slower than libgomp's default both idle and
+with a core taken (the JSON beside the results says by how much); one thread is what holds up
+on a busy machine (``threads=1``, a sweep's ``--threads 1``).
 """
 
 from __future__ import annotations
@@ -21,9 +22,8 @@ import time
 from pathlib import Path
 
 RESULTS = Path(__file__).parent / "results" / "threads.json"
-# libgomp's default when nothing is set is to spin 300,000 times, then sleep: spelled out here,
-# since flatwm sets PASSIVE only where neither variable is set
-POLICIES = {"gomp-default": {"GOMP_SPINCOUNT": "300000"}, "ACTIVE": {"OMP_WAIT_POLICY": "ACTIVE"}, "flatwm": {}}
+# libgomp's default (nothing set: spin a while, then sleep), always spinning, and sleeping at once
+POLICIES = {"gomp-default": {}, "ACTIVE": {"OMP_WAIT_POLICY": "ACTIVE"}, "PASSIVE": {"OMP_WAIT_POLICY": "PASSIVE"}}
 
 CHILD = r"""
 import json, sys, statistics, time
