@@ -78,9 +78,11 @@ def cmd_eval(overrides: Sequence[str]) -> int:
         )
     path = Path(str(values.pop("checkpoint")))
     path = path / checkpoint.CHECKPOINT if path.is_dir() else path
-    state = checkpoint.load(path)
+    state = checkpoint.read(path)
     video = Path(str(values.pop("video"))) if "video" in values else None
     official = is_official(state)
+    if not official:
+        checkpoint.check(state, path)
     if official:  # the weights alone: the task and the model's keys come from the command line
         if "task" not in values:
             raise ConfigError(

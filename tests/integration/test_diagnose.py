@@ -25,6 +25,9 @@ from flatwm.train.seeding import set_seed  # noqa: E402
 TINY = {**TINY_TDMPC2, "task": "dmc/cartpole-swingup", "eval_freq": 500, "eval_episodes": 2, "threads": 1}
 
 
+# about five minutes on 2 cores (two trainings, Lanczos on two splits, a planned episode, the CLI
+# again): make test-slow. The maths it relies on is checked exactly in tests/unit/test_diagnostics*.py
+@pytest.mark.slow
 def test_diagnose_measures_named_splits_and_theorem_1_terms(tmp_path: Path) -> None:
     # two episodes in the replay (capacity 1010): the first drawn by 999 + 11 updates' worth, the
     # second, filed at step 1000, only by the last 11

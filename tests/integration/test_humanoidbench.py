@@ -164,7 +164,10 @@ def test_seeded_resets_and_steps_repeat() -> None:
     assert all(torch.equal(x, y) for x, y in zip(a, b)) and not torch.equal(a[0], c[0])
 
 
-@pytest.mark.parametrize("task", ["humanoidbench/h1-walk", "humanoidbench/h1hand-stand"])
+# h1hand-stand repeats h1-walk's path (the same loop and agent on a bigger robot): make test-slow
+@pytest.mark.parametrize(
+    "task", ["humanoidbench/h1-walk", pytest.param("humanoidbench/h1hand-stand", marks=pytest.mark.slow)]
+)
 def test_tdmpc2_trains_on_the_suite(tmp_path, task: str) -> None:  # noqa: ANN001
     import csv
 

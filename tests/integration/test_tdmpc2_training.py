@@ -44,13 +44,21 @@ def final_weights(run_dir: Path) -> dict[str, torch.Tensor]:
     return checkpoint.load(run_dir / checkpoint.CHECKPOINT)["agent"]["model"]
 
 
+# SAM off and on (the paper's target) in the default suite; the other targets and modes, whose
+# updates tests/unit/test_tdmpc2_update.py checks against a naive SAM, train here in make test-slow
 SAM_VARIANTS = [
     {"sam.rho": 0.0},
     {"sam.rho": 1e-3, "sam.target": "dynamics"},
-    {"sam.rho": 1e-3, "sam.target": "dynamics+encoder"},
-    {"sam.rho": 1e-3, "sam.target": "reward_value"},
-    {"sam.rho": 1e-3, "sam.target": "policy"},
-    {"sam.rho": 1e-3, "sam.target": "dynamics", "sam.mode": "full", "sam.adaptive": True, "sam.every": 2},
+    *(
+        pytest.param(v, marks=pytest.mark.slow)
+        for v in (
+            {"sam.rho": 1e-3, "sam.target": "dynamics+encoder"},
+            {"sam.rho": 1e-3, "sam.target": "reward_value"},
+            {"sam.rho": 1e-3, "sam.target": "policy"},
+            {"sam.rho": 1e-3, "sam.target": "world_model"},
+            {"sam.rho": 1e-3, "sam.target": "dynamics", "sam.mode": "full", "sam.adaptive": True, "sam.every": 2},
+        )
+    ),
 ]
 
 

@@ -34,22 +34,32 @@ def save(path: Path, state: dict[str, Any]) -> None:
         raise
 
 
-def load(path: Path, mmap: bool = False) -> dict[str, Any]:
-    """The checkpoint's contents; ``mmap=True`` maps tensors instead of reading them, for a cheap
-    look at the counters of a checkpoint that holds a large replay buffer."""
+def read(path: Path, mmap: bool = False) -> Any:
+    """Whatever ``path`` holds (a flatwm checkpoint, or e.g. an official TD-MPC2 file); an
+    unreadable file is a :class:`CheckpointError` naming it. ``mmap=True`` maps tensors instead of
+    reading them, for a cheap look at the counters of a checkpoint that holds a large replay."""
     if not path.exists():
         raise FileNotFoundError(f"no checkpoint at {path}")
     try:
         # our own files hold numpy RNG states and plain Python objects besides tensors
-        state = torch.load(path, map_location="cpu", weights_only=False, mmap=mmap)
+        return torch.load(path, map_location="cpu", weights_only=False, mmap=mmap)
     except (RuntimeError, EOFError, pickle.UnpicklingError, ValueError, AttributeError, ImportError) as err:
         why = str(err).splitlines()[0].split(". ")[0]  # torch's messages run on for lines
         raise CheckpointError(
             f"cannot read checkpoint {path} ({path.stat().st_size} bytes; empty, truncated or corrupt): {why}"
         ) from None
+
+
+def check(state: Any, path: Path) -> dict[str, Any]:
+    """``state`` if it is a flatwm checkpoint, else a :class:`CheckpointError` naming ``path``."""
     if not isinstance(state, dict) or any(k not in state for k in KEYS):
         raise CheckpointError(f"{path} is not a flatwm checkpoint (it lacks {', '.join(KEYS)})")
     return state
+
+
+def load(path: Path, mmap: bool = False) -> dict[str, Any]:
+    """The flatwm checkpoint at ``path`` (see :func:`read` and :func:`check`)."""
+    return check(read(path, mmap), path)
 
 
 # what a resumed run may change: how it runs, not what it computes; run_dir too, as the checkpoint
