@@ -12,7 +12,7 @@ import pytest
 pytest.importorskip("dm_control")
 
 import torch  # noqa: E402
-from conftest import TINY_TDMPC2  # noqa: E402
+from tiny import TINY_TDMPC2  # noqa: E402
 
 from flatwm.agents.tdmpc2 import TDMPC2Config  # noqa: E402
 from flatwm.config import build, from_dict  # noqa: E402

@@ -10,7 +10,7 @@ import torch
 
 pytest.importorskip("dm_control")
 
-from conftest import TINY_TDMPC2  # noqa: E402
+from tiny import TINY_TDMPC2  # noqa: E402
 
 from flatwm.cli import main  # noqa: E402
 from flatwm.train import checkpoint  # noqa: E402

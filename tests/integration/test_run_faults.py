@@ -13,7 +13,7 @@ import pytest
 
 pytest.importorskip("gymnasium")
 
-from conftest import TINY_TDMPC2  # noqa: E402
+from tiny import TINY_TDMPC2  # noqa: E402
 
 from flatwm import cli  # noqa: E402
 from flatwm.agents.tdmpc2 import TDMPC2Config  # noqa: E402

@@ -10,7 +10,7 @@ import pytest
 
 pytest.importorskip("dm_control")
 
-from conftest import TINY_TDMPC2  # noqa: E402
+from tiny import TINY_TDMPC2  # noqa: E402
 
 from flatwm.agents.tdmpc2 import TDMPC2Agent  # noqa: E402
 from flatwm.experiments import expand  # noqa: E402

@@ -16,7 +16,7 @@ import pytest
 
 pytest.importorskip("dm_control")
 
-from conftest import TINY_TDMPC2  # noqa: E402
+from tiny import TINY_TDMPC2  # noqa: E402
 
 from flatwm.experiments import expand  # noqa: E402
 from flatwm.experiments.local import run_local  # noqa: E402

@@ -13,7 +13,7 @@ import torch
 
 pytest.importorskip("dm_control")
 
-from conftest import TINY_TDMPC2  # noqa: E402
+from tiny import TINY_TDMPC2  # noqa: E402
 
 from flatwm.agents.tdmpc2 import TDMPC2Agent, TDMPC2Config  # noqa: E402
 from flatwm.config import build  # noqa: E402

@@ -13,7 +13,7 @@ import pytest
 pytest.importorskip("dm_control")
 cv2 = pytest.importorskip("cv2")
 
-from conftest import TINY_TDMPC2  # noqa: E402
+from tiny import TINY_TDMPC2  # noqa: E402
 
 from flatwm.agents import agent_module  # noqa: E402
 from flatwm.agents.tdmpc2 import TDMPC2Config  # noqa: E402
