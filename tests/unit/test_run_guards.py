@@ -113,7 +113,7 @@ def test_help_shows_the_declared_defaults() -> None:
     lines = help_lines(TDMPC2Config)
     assert any(line.startswith("  sam.rho (float, default -1.0): ") for line in lines)  # not SAMConfig's 0.0
     assert any(line.startswith("  enc_dim (int, default -1): ") for line in lines)
-    assert any(line.startswith("  sam.target (str, default 'world_model')") for line in help_lines(TwisterConfig))
+    assert any(line.startswith("  sam.target (str, default 'dynamics')") for line in help_lines(TwisterConfig))
 
 
 @pytest.mark.parametrize("damage", ["empty", "truncated", "garbage", "not_a_checkpoint"])
