@@ -175,10 +175,10 @@ def profile_case(fn: Callable[[], Any], device: torch.device, peak_gflops: float
     shares = {k: v / 1e6 / total_s for k, v in parts.items()}
     shares["outside_ops"] = max(0.0, 1 - sum(shares.values()))
     flops = sum(e.flops or 0 for e in events if e.name in MATMUL_OPS) / calls
-    labelled = {e.name: e.cpu_time_total for e in events if e.name.startswith("sam/")}
-    sam_parts = {
-        name: sum(e.cpu_time_total for e in events if e.name == name) / 1e6 / calls for name in sorted(labelled)
-    }
+    sam_parts: dict[str, float] = {}
+    for e in events:
+        if e.name.startswith("sam/"):
+            sam_parts[e.name] = sam_parts.get(e.name, 0.0) + e.cpu_time_total / 1e6 / calls
     if device.type == "cuda":
         peak = torch.cuda.max_memory_allocated(device) - start_mem
     else:  # live bytes over time from every allocation and free the profiler saw
