@@ -22,6 +22,7 @@ from flatwm.config import build, parse_overrides  # noqa: E402
 from flatwm.envs import make  # noqa: E402
 from flatwm.train.loop import evaluate  # noqa: E402
 from flatwm.train.run import train  # noqa: E402
+from flatwm.train.seeding import set_seed  # noqa: E402
 
 
 def read_video(path: Path) -> tuple[list[np.ndarray], float]:
@@ -39,6 +40,9 @@ def read_video(path: Path) -> tuple[list[np.ndarray], float]:
 def test_an_evaluation_video_holds_the_first_episode_frame_by_frame(tmp_path: Path) -> None:
     cfg = build(TDMPC2Config, {**TINY_TDMPC2, "task": "dmc/cartpole-swingup", "mpc": False})
     env = make(cfg.task, cfg.seed)
+    set_seed(
+        cfg.seed
+    )  # the agent's initial weights, so the policy (and how far the cart moves) is the same in any test order
     agent = agent_module("tdmpc2").make_agent(cfg, env, __import__("torch").device("cpu"))
     video = tmp_path / "videos" / "eval.mp4"
     summary, _ = evaluate(agent, env, 2, agent.discount, video)
