@@ -238,7 +238,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         why = f": {outcome.error.strip().splitlines()[-1]}" if outcome.error else ""
         print(f"[{done}/{total}] {outcome.status:8s} {outcome.run.label()}{tail}{why}", flush=True)
 
-    steps = {r.id: r.config().steps for r in runs}
+    steps = {r.id: r.budget() for r in runs}
 
     def progress(finished: set[str]) -> None:
         print(progress_table(runs, finished, steps), flush=True)
@@ -382,12 +382,71 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_collect(overrides: Sequence[str]) -> int:
+    from tqdm import tqdm
+
+    from flatwm.buffers.datasets import CollectConfig, collect
+    from flatwm.envs import make
+
+    cfg = build(CollectConfig, parse_overrides(overrides))
+    path = cfg.path()
+    if path.exists():
+        raise ValueError(f"{path} already holds a dataset; remove it or choose another dataset=NAME")
+    env = make(cfg.task, cfg.seed, cfg.env_import)  # refuse an unknown task before anything runs
+    total = cfg.episodes * env.max_episode_steps
+    env.close()
+    with tqdm(total=total, desc=f"collect {cfg.task}", unit="step", disable=not cfg.progress) as bar:
+        data = collect(
+            cfg.task,
+            path,
+            cfg.episodes,
+            cfg.seed,
+            cfg.behaviour,
+            cfg.source,
+            cfg.random_prob,
+            cfg.env_import,
+            bar.update,
+        )
+    steps = sum(int(ep["obs"].shape[0]) - 1 for ep in data["episodes"])
+    print(f"wrote {path}: {len(data['episodes'])} episodes, {steps} transitions ({data['behaviour']})")
+    return 0
+
+
+def cmd_offline(overrides: Sequence[str]) -> int:
+    from flatwm.train.offline import FINAL, OfflineConfig, run_dir_of, train_offline
+
+    cfg = build(OfflineConfig, parse_overrides(overrides))
+    try:
+        run_dir = train_offline(cfg)
+    except KeyboardInterrupt:
+        print(f"flatwm offline: interrupted; continue it with resume=true ({run_dir_of(cfg)})", file=sys.stderr)
+        return 130
+    last = json.loads((run_dir / FINAL).read_text())["last"]
+    k = cfg.open_loop
+    print(
+        f"run finished: {run_dir}\n  held-out: consistency {float(last['heldout_consistency']):.4g}, "
+        f"latent error k=1 {float(last['heldout_latent_1']):.4g} / k={k} {float(last[f'heldout_latent_{k}']):.4g}, "
+        f"lambda_max {float(last['heldout_lambda_max']):.4g}"
+    )
+    return 0
+
+
 COMMANDS = {
     "train": (cmd_train, "train an agent: flatwm train agent=tdmpc2 task=dmc/dog-run [key=value ...]"),
     "eval": (
         cmd_eval,
         "evaluate a checkpoint: flatwm eval checkpoint=PATH [eval_episodes=N seed=S video=OUT.mp4]; "
         "an official TD-MPC2 .pt also takes task=... [model_size=N]",
+    ),
+    "collect": (
+        cmd_collect,
+        "collect a fixed dataset: flatwm collect task=dmc/dog-run behaviour=random episodes=12 data_dir=DIR "
+        "[behaviour=planner source=CHECKPOINT random_prob=P]",
+    ),
+    "offline": (
+        cmd_offline,
+        "train TD-MPC2 on a fixed dataset, measured on held-out episodes: flatwm offline task=... data_dir=DIR "
+        "dataset=random sam.rho=1e-3 updates=2000",
     ),
     "describe": (cmd_describe, "print shapes and parameter counts: flatwm describe agent=tdmpc2 task=dmc/dog-run"),
     "render": (
@@ -503,6 +562,12 @@ def _dispatch(argv: Sequence[str] | None) -> int:
         print(COMMANDS[args.command][1])
         if args.command in ("train", "describe"):
             print(_agent_help(args.overrides))
+        elif args.command in ("collect", "offline"):
+            from flatwm.buffers.datasets import CollectConfig
+            from flatwm.train.offline import OfflineConfig
+
+            cls = CollectConfig if args.command == "collect" else OfflineConfig
+            print("keys (key=value):\n" + "\n".join(help_lines(cls)))
         return 0
     try:
         return COMMANDS[args.command][0](args.overrides)

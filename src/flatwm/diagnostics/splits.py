@@ -21,20 +21,17 @@ A split is a list of mini-batches, each with the weight its windows carry in the
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from torch import Tensor
 
-from flatwm import __version__
-from flatwm.envs import make
-from flatwm.train.loop import _entry, _stack, seed_steps
+from flatwm.buffers import datasets
+from flatwm.train.loop import seed_steps
 
-COMMON_BEHAVIOUR = "uniform random actions in [-1, 1]^action_dim"
+COMMON_BEHAVIOUR = datasets.RANDOM
 
 
 @dataclass
@@ -182,32 +179,7 @@ def common_path(folder: Path, task: str) -> Path:
 def collect_common(task: str, path: Path, episodes: int = 2, seed: int = 0, env_import: str = "") -> dict[str, Any]:
     """``episodes`` whole episodes of ``task`` (environment seeded with ``seed``) under uniform
     random actions drawn from ``numpy.random.default_rng(seed)``, written to ``path``."""
-    if not (isinstance(episodes, int) and episodes >= 1):
-        raise ValueError(f"the common dataset needs episodes >= 1, got {episodes!r}")
-    env = make(task, seed, env_import)
-    rng = np.random.default_rng(seed)
-    out = []
-    try:
-        for _ in range(episodes):
-            obs, done, info = env.reset(), False, {}
-            entries = [_entry(obs, torch.full((env.action_dim,), math.nan), math.nan, math.nan)]
-            while not done:
-                action = torch.from_numpy(rng.uniform(-1.0, 1.0, env.action_dim).astype(np.float32))
-                obs, reward, done, info = env.step(action)
-                entries.append(_entry(obs, action, reward, info.get("terminated", 0.0)))
-            out.append(_stack(entries))
-    finally:
-        env.close()
-    data = {
-        "task": task,
-        "behaviour": COMMON_BEHAVIOUR,
-        "seed": seed,
-        "episodes": out,
-        "flatwm": __version__,
-    }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(data, path)
-    return data
+    return datasets.collect(task, path, episodes, seed, "random", env_import=env_import)
 
 
 def load_common(path: Path, task: str) -> dict[str, Any]:

@@ -35,6 +35,8 @@ from typing import Any
 from flatwm.experiments.spec import Run
 from flatwm.train import checkpoint
 from flatwm.train.lock import LOCK, run_lock_held
+from flatwm.train.offline import FINAL
+from flatwm.train.offline import LOG as OFFLINE_LOG
 
 STATUS_FILE = "status.json"
 # what torch.load raises on an empty, torn or foreign file
@@ -61,6 +63,8 @@ def examine(run_dir: Path) -> tuple[str, str]:
     if run_lock_held(run_dir):
         return "locked", f"another process holds {run_dir / LOCK}"
     path = run_dir / checkpoint.CHECKPOINT
+    if not path.exists() and (run_dir / FINAL).exists():
+        return "complete", ""  # an offline run kept without its checkpoint (a committed study)
     if path.exists():
         try:
             return ("complete" if checkpoint.load(path, mmap=True)["loop"]["complete"] else "resumable"), ""
@@ -80,6 +84,7 @@ def run_state(run_dir: Path) -> str:
 
 def execute(run: Run, retries: int) -> Outcome:
     """One run, in the current process, with up to ``retries`` further attempts."""
+    from flatwm.train.offline import train_offline
     from flatwm.train.run import clear_run_files, train
 
     start = time.perf_counter()
@@ -95,7 +100,7 @@ def execute(run: Run, retries: int) -> Outcome:
         if state in ("new", "failed") and run.run_dir.exists():
             clear_run_files(run.run_dir)  # it died before its first checkpoint: nothing to resume
         try:
-            train(cfg)
+            (train_offline if run.command == "offline" else train)(cfg)
         except Exception:  # noqa: BLE001 - isolate the run, record why, let the others go on
             error = traceback.format_exc()
             run.run_dir.mkdir(parents=True, exist_ok=True)
@@ -107,8 +112,10 @@ def execute(run: Run, retries: int) -> Outcome:
 
 
 def last_step(run_dir: Path) -> int:
-    """The step of the run's last logged episode (0 before its first)."""
-    path = run_dir / "train.csv"
+    """The step of the run's last logged episode, or an offline run's last measured update (0 before)."""
+    path, key = run_dir / "train.csv", "step"
+    if not path.exists():
+        path, key = run_dir / OFFLINE_LOG, "update"
     if not path.exists():
         return 0
     with path.open() as f:
@@ -116,7 +123,7 @@ def last_step(run_dir: Path) -> int:
     if len(lines) < 2:
         return 0
     header, last = lines[0].split(","), lines[-1].split(",")
-    return int(float(last[header.index("step")])) if "step" in header and len(last) == len(header) else 0
+    return int(float(last[header.index(key)])) if key in header and len(last) == len(header) else 0
 
 
 def progress_table(runs: list[Run], finished: set[str], steps: dict[str, int]) -> str:

@@ -1,6 +1,7 @@
 """Sweep specs: a YAML grid of tasks x seeds x variants x (any key) -> runs with stable ids.
 
     name: cpu-mini
+    command: train                  # or offline: the fixed-dataset study (flatwm offline)
     agent: tdmpc2
     tasks: [dmc/cartpole-swingup, dmc/reacher-easy]
     seeds: [1, 2, 3]
@@ -45,7 +46,19 @@ NOT_IN_ID = (
     "exp_name",
     "save_video",
 )
-SPEC_KEYS = {"name", "agent", "tasks", "seeds", "variants", "grid", "overrides"}
+SPEC_KEYS = {"name", "command", "agent", "tasks", "seeds", "variants", "grid", "overrides"}
+# what a run of the spec is: online training (``flatwm train``) or the offline study (``flatwm offline``)
+SPEC_COMMANDS = ("train", "offline")
+
+
+def config_class(command: str, agent: str) -> type:
+    if command == "offline":
+        if agent != "tdmpc2":
+            raise ConfigError(f"command: offline trains TD-MPC2's world model; got agent: {agent}")
+        from flatwm.train.offline import OfflineConfig
+
+        return OfflineConfig
+    return agent_module(agent).Config
 
 
 @dataclass(frozen=True)
@@ -58,9 +71,15 @@ class Run:
     grid: dict[str, Any]
     overrides: dict[str, Any]  # everything to pass to the agent's config, run_dir included
     run_dir: Path
+    command: str = "train"
 
     def config(self) -> Any:
-        return build(agent_module(self.overrides["agent"]).Config, self.overrides)
+        return build(config_class(self.command, self.overrides["agent"]), self.overrides)
+
+    def budget(self) -> int:
+        """Its length: environment steps (train) or updates (offline)."""
+        cfg = self.config()
+        return int(cfg.updates if self.command == "offline" else cfg.steps)
 
     def label(self) -> str:
         extra = ",".join(f"{k}={v}" for k, v in self.grid.items())
@@ -126,6 +145,10 @@ def expand(spec: Mapping[str, Any], out: Path) -> list[Run]:
     if unknown:
         raise ConfigError(f"unknown sweep spec keys {sorted(unknown)}; a spec has {sorted(SPEC_KEYS)}")
     name, agent = str(spec["name"]), str(spec.get("agent", "tdmpc2"))
+    command = str(spec.get("command", "train"))
+    if command not in SPEC_COMMANDS:
+        raise ConfigError(f"sweep spec command must be one of {', '.join(SPEC_COMMANDS)}, got {command!r}")
+    cls = config_class(command, agent)
     variants = spec.get("variants") or [{"name": "default", "overrides": {}}]
     for v in variants:
         if not isinstance(v, Mapping) or "name" not in v or set(v) - {"name", "overrides"}:
@@ -152,7 +175,7 @@ def expand(spec: Mapping[str, Any], out: Path) -> list[Run]:
             }
             label = f"{task} {variant['name']} {cell} seed={seed}"
             try:
-                cfg = build(agent_module(agent).Config, overrides)
+                cfg = build(cls, overrides)
             except ConfigError as err:
                 raise ConfigError(f"run {label}: {err}") from None
             rid = run_id(cfg)
@@ -160,7 +183,17 @@ def expand(spec: Mapping[str, Any], out: Path) -> list[Run]:
             parts = [_dir_name("name", name), _dir_name("task", task.replace("/", "-")), str(variant["name"]), cell_dir]
             run_dir = out.joinpath(*parts, f"seed{seed}-{rid}")
             runs.append(
-                Run(rid, name, task, int(seed), variant["name"], cell, {**overrides, "run_dir": str(run_dir)}, run_dir)
+                Run(
+                    rid,
+                    name,
+                    task,
+                    int(seed),
+                    variant["name"],
+                    cell,
+                    {**overrides, "run_dir": str(run_dir)},
+                    run_dir,
+                    command,
+                )
             )
     ids = [r.id for r in runs]
     if len(set(ids)) != len(ids):

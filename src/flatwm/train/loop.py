@@ -30,6 +30,7 @@ from torch import Tensor
 
 from flatwm import __version__
 from flatwm.buffers import EpisodeBuffer
+from flatwm.buffers.datasets import entry, stack
 from flatwm.config import RunConfig, to_dict
 from flatwm.envs import Env
 from flatwm.train import checkpoint
@@ -111,19 +112,6 @@ def write_run_files(run_dir: Path, cfg: RunConfig, device: torch.device, extra: 
     (run_dir / "meta.json").write_text(json.dumps(meta, indent=2, default=str) + "\n")
 
 
-def _stack(entries: list[dict[str, Tensor]]) -> dict[str, Tensor]:
-    return {k: torch.stack([e[k] for e in entries]) for k in entries[0]}
-
-
-def _entry(obs: Tensor, action: Tensor, reward: float, terminated: float) -> dict[str, Tensor]:
-    return {
-        "obs": obs.float(),
-        "action": action.float(),
-        "reward": torch.tensor(reward, dtype=torch.float32),
-        "terminated": torch.tensor(terminated, dtype=torch.float32),
-    }
-
-
 def evaluate(
     agent: Agent,
     env: Env,
@@ -140,14 +128,14 @@ def evaluate(
     for i in range(episodes):
         obs, done, ret, mc, scale, t = env.reset(), False, 0.0, 0.0, 1.0, 0
         frames = [env.render()] if video is not None and i == 0 else None  # type: ignore[attr-defined]
-        entries = [] if record is None else [_entry(obs, torch.full((env.action_dim,), math.nan), math.nan, math.nan)]
+        entries = [] if record is None else [entry(obs, torch.full((env.action_dim,), math.nan), math.nan, math.nan)]
         v_hat = agent.value_estimate(obs)
         info: dict[str, float] = {}
         while not done:
             action = agent.act(obs, t0=t == 0, eval_mode=True)
             obs, reward, done, info = env.step(action)
             if record is not None:
-                entries.append(_entry(obs, action, reward, info.get("terminated", 0.0)))
+                entries.append(entry(obs, action, reward, info.get("terminated", 0.0)))
             if tick is not None:
                 tick()
             if frames is not None:
@@ -159,7 +147,7 @@ def evaluate(
         if frames is not None and video is not None:
             write_mp4(frames, video, env.render_fps)  # type: ignore[attr-defined]
         if record is not None:
-            record.append(_stack(entries))
+            record.append(stack(entries))
         returns.append(ret)
         successes.append(info.get("success", 0.0))
         lengths.append(t)
@@ -217,21 +205,22 @@ class DivergedError(ValueError):
     """Training produced a non-finite or exploding loss."""
 
 
-def check_divergence(trainer: Any, metrics: dict[str, float]) -> None:
-    """Stop a training loop (``Trainer`` or ``StreamTrainer``) whose update returned a non-finite metric
-    or a loss beyond ``cfg.divergence_guard``, before it checkpoints the diverged weights."""
-    guard = trainer.cfg.divergence_guard
+def check_divergence(metrics: dict[str, float], guard: float, at: str, checkpoint_path: Path) -> None:
+    """Stop a training loop whose update returned a non-finite metric or a loss beyond ``guard``
+    (its ``divergence_guard``), before it checkpoints the diverged weights; ``at`` says where."""
     for key, value in metrics.items():
-        if math.isfinite(value) and not (guard > 0 and key.endswith("_loss") and abs(value) > guard):
+        if not isinstance(value, float) or (
+            math.isfinite(value) and not (guard > 0 and key.endswith("_loss") and abs(value) > guard)
+        ):
             continue
         why = "not finite" if not math.isfinite(value) else f"beyond divergence_guard={guard:g}"
         kept = (
-            f"the last checkpoint, {trainer.checkpoint_path}, is kept"
-            if trainer.checkpoint_path.exists()
+            f"the last checkpoint, {checkpoint_path}, is kept"
+            if checkpoint_path.exists()
             else "no checkpoint had been written"
         )
         raise DivergedError(
-            f"training diverged at step {trainer.state.step}: {key}={value:.4g} ({why}); {kept}. "
+            f"training diverged at {at}: {key}={value:.4g} ({why}); {kept}. "
             "Lower the learning rate, or set divergence_guard (0: stop only on non-finite values)"
         )
 
@@ -357,7 +346,9 @@ class Trainer:
         ) as burst:
             for _ in range(self.seed_steps):
                 self.state.train_metrics = self.agent.update(self.buffer.sample(self.rng))
-                check_divergence(self, self.state.train_metrics)
+                check_divergence(
+                    self.state.train_metrics, self.cfg.divergence_guard, f"step {self.state.step}", self.checkpoint_path
+                )
                 burst.update(1)
         bar.close()
         return self._step_bar(min(self.state.step, self.cfg.steps))
@@ -386,7 +377,7 @@ class Trainer:
                             raise ValueError(
                                 "the environment terminated an episode but the agent has no termination head; set episodic=true"
                             )
-                        episode = _stack(s.entries)
+                        episode = stack(s.entries)
                         self.logger.log(
                             "train",
                             {
@@ -400,7 +391,7 @@ class Trainer:
                         self.buffer.add(episode)
                         s.episode += 1
                     obs = env.reset()
-                    s.entries = [_entry(obs, torch.full((env.action_dim,), math.nan), math.nan, math.nan)]
+                    s.entries = [entry(obs, torch.full((env.action_dim,), math.nan), math.nan, math.nan)]
                 else:
                     assert obs is not None
                 if s.step > self.seed_steps:
@@ -408,12 +399,12 @@ class Trainer:
                 else:
                     action = self._random_action()
                 obs, reward, done, s.last_info = env.step(action)
-                s.entries.append(_entry(obs, action, reward, s.last_info.get("terminated", 0.0)))
+                s.entries.append(entry(obs, action, reward, s.last_info.get("terminated", 0.0)))
                 if s.step == self.seed_steps:
                     bar = self._pretrain(bar)
                 elif s.step > self.seed_steps:
                     s.train_metrics = self.agent.update(self.buffer.sample(self.rng))
-                    check_divergence(self, s.train_metrics)
+                    check_divergence(s.train_metrics, self.cfg.divergence_guard, f"step {s.step}", self.checkpoint_path)
                 s.step += 1
                 if s.step <= cfg.steps:
                     bar.update(1)

@@ -68,7 +68,18 @@ def run_dir_of(cfg: Any) -> Path:
 
 # what a run writes in its directory besides the checkpoint: cleared when a run that died before
 # its first checkpoint starts again (never anything else: the directory may hold the user's files)
-RUN_FILES = ("config.json", "meta.json", "eval.csv", "train.csv", "value_error.csv", checkpoint.CHECKPOINT + ".tmp")
+RUN_FILES = (
+    "config.json",
+    "meta.json",
+    "eval.csv",
+    "train.csv",
+    "value_error.csv",
+    "offline.csv",
+    "final.json",
+    checkpoint.CHECKPOINT + ".tmp",
+)
+# the logs whose presence says a run got as far as measuring something
+FIRST_LOGS = ("eval.csv", "offline.csv")
 RUN_DIRS = ("tensorboard", "videos")
 
 
@@ -90,7 +101,7 @@ def plan_start(cfg: Any, run_dir: Path) -> str:
             )
         return "fresh"
     if not cfg.resume:
-        if (run_dir / "eval.csv").exists():
+        if any((run_dir / name).exists() for name in FIRST_LOGS):
             raise FileExistsError(
                 f"{run_dir} holds a run that stopped before its first checkpoint; pass resume=true to start it "
                 "again from step 0, or choose another run_dir or exp_name"

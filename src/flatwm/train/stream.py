@@ -143,7 +143,7 @@ class StreamTrainer:
                 if self.buffer.windows >= cfg.prefill:
                     for _ in range(cfg.train_ratio):
                         s.train_metrics = self.agent.update(self.buffer.sample(self.rng, cfg.batch_size))
-                        check_divergence(self, s.train_metrics)
+                        check_divergence(s.train_metrics, cfg.divergence_guard, f"step {s.step}", self.checkpoint_path)
                     s.step += 1
                     bar.update(1)
                     if s.step % cfg.eval_freq == 0:
