@@ -18,6 +18,7 @@ Behaviours:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -96,7 +97,9 @@ def _agent_from(source: Path, task: str) -> Any:
     if saved.get("task") != task:
         raise ValueError(f"{path} was trained on task={saved.get('task')!r}, not on task={task!r}")
     module = agent_module("tdmpc2")
-    cfg = from_dict(module.Config, {**saved, "device": "cpu"})
+    # an offline run's checkpoint holds the TD-MPC2 config plus its own keys: the agent needs the former
+    keys = {f.name for f in dataclasses.fields(module.Config)}
+    cfg = from_dict(module.Config, {**{k: v for k, v in saved.items() if k in keys}, "device": "cpu"})
     env = make(task, 0)
     try:
         agent = module.make_agent(cfg, env, torch.device("cpu"))

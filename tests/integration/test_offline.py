@@ -1,0 +1,144 @@
+"""flatwm collect and flatwm offline on a real task: datasets, a run's logs, resume, the sweep engine."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from tiny import TINY_TDMPC2
+
+from flatwm.buffers import datasets
+from flatwm.cli import main
+from flatwm.config import build
+from flatwm.train.offline import FINAL, LOG, OfflineConfig, OfflineTrainer, train_offline
+
+TASK = "dmc/cartpole-swingup"
+# the tiny TD-MPC2 without the online loop's keys, and measurements shrunk to match
+TINY = {k: v for k, v in TINY_TDMPC2.items() if k not in ("seed_steps", "steps")}
+MEASURE = {
+    "updates": 6,
+    "log_freq": 3,
+    "open_loop": 4,
+    "metric_windows": 64,
+    "curvature_windows": 32,
+    "lanczos_iter": 4,
+    "r1_steps": 2,
+    "r1_radii": [1e-2],
+    "threads": 1,
+    "heldout_episodes": 1,
+}
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    folder = tmp_path_factory.mktemp("datasets")
+    datasets.collect(TASK, datasets.dataset_path(folder, TASK, "random"), 3, seed=0)
+    return folder
+
+
+def offline_cfg(data_dir: Path, run_dir: Path, **extra: object) -> OfflineConfig:
+    return build(
+        OfflineConfig, {**TINY, **MEASURE, "task": TASK, "data_dir": str(data_dir), "run_dir": str(run_dir), **extra}
+    )
+
+
+def test_a_random_dataset_is_seeded_whole_episodes_and_is_never_overwritten(data_dir: Path, tmp_path: Path) -> None:
+    path = datasets.dataset_path(data_dir, TASK, "random")
+    first = datasets.load(path, TASK)
+    again = datasets.collect(TASK, tmp_path / "again.pt", 3, seed=0)
+    assert len(first["episodes"]) == 3 and first["behaviour"] == datasets.RANDOM and first["seed"] == 0
+    for a, b in zip(first["episodes"], again["episodes"]):
+        assert a["obs"].shape == (501, 5) and torch.isnan(a["action"][0]).all()
+        for key in ("obs", "action", "reward", "terminated"):
+            torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, equal_nan=True)
+    before = path.read_bytes()
+    assert main(["collect", f"task={TASK}", f"data_dir={data_dir}", "episodes=1", "progress=false"]) == 2
+    assert path.read_bytes() == before
+    with pytest.raises(
+        ValueError, match="holds a dataset of task='dmc/cartpole-swingup', not of task='dmc/walker-run'"
+    ):
+        datasets.load(path, "dmc/walker-run")
+
+
+def test_an_offline_run_measures_both_splits_and_resumes_bit_for_bit(data_dir: Path, tmp_path: Path) -> None:
+    whole = train_offline(offline_cfg(data_dir, tmp_path / "whole"))
+    rows = list(csv.DictReader((whole / LOG).open()))
+    assert [int(r["update"]) for r in rows] == [0, 3, 6]
+    final = json.loads((whole / FINAL).read_text())
+    assert final["train_episodes"] == 2 and final["heldout_episodes"] == 1 and final["updates"] == 6
+    last = final["last"]
+    for split in ("train", "heldout"):
+        for key in ("consistency", "latent_1", "latent_4", "reward_4", "value_mae", "lambda_max", "r1_0.01"):
+            assert float(last[f"{split}_{key}"]) >= 0, (split, key)
+    assert float(last["gap_latent_4"]) == pytest.approx(float(last["heldout_latent_4"]) - float(last["train_latent_4"]))
+    assert float(rows[-1]["heldout_latent_1"]) < float(rows[0]["heldout_latent_1"])  # six updates already help
+
+    class Stop:  # interrupts after the 4th update: the checkpoint is the one at update 3
+        n = 0
+
+        def update(self, _: int) -> None:
+            self.n += 1
+            if self.n == 4:
+                raise KeyboardInterrupt
+
+    cut_cfg = offline_cfg(data_dir, tmp_path / "cut")
+    trainer = OfflineTrainer(cut_cfg, tmp_path / "cut")
+    (tmp_path / "cut").mkdir()
+    with pytest.raises(KeyboardInterrupt):
+        trainer.train(Stop())
+    (tmp_path / "cut" / "config.json").write_text(json.dumps(json.loads((whole / "config.json").read_text())))
+    cut = train_offline(offline_cfg(data_dir, tmp_path / "cut", resume=True))
+    resumed = list(csv.DictReader((cut / LOG).open()))
+    timing = ("update_seconds",)
+    assert [{k: v for k, v in r.items() if k not in timing} for r in resumed] == [
+        {k: v for k, v in r.items() if k not in timing} for r in rows
+    ]
+    a = torch.load(whole / "checkpoint.pt", weights_only=False)["agent"]["model"]
+    b = torch.load(cut / "checkpoint.pt", weights_only=False)["agent"]["model"]
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0)
+
+
+def test_a_planner_dataset_from_an_offline_runs_checkpoint(data_dir: Path, tmp_path: Path) -> None:
+    run = train_offline(offline_cfg(data_dir, tmp_path / "run", updates=3))
+    path = tmp_path / "planned.pt"
+    data = datasets.collect(TASK, path, 1, seed=1, behaviour="planner", source=str(run), random_prob=0.9)
+    again = datasets.collect(
+        TASK, tmp_path / "again.pt", 1, seed=1, behaviour="planner", source=str(run), random_prob=0.9
+    )
+    assert "MPPI" in data["behaviour"] and "probability 0.9" in data["behaviour"]
+    torch.testing.assert_close(data["episodes"][0]["action"], again["episodes"][0]["action"], equal_nan=True)
+    with pytest.raises(ValueError, match="holds no episode replay"):
+        datasets.collect(TASK, tmp_path / "replay.pt", 1, behaviour="replay", source=str(run))
+    with pytest.raises(ValueError, match="was trained on task='dmc/cartpole-swingup', not on task='dmc/walker-run'"):
+        datasets.collect("dmc/walker-run", tmp_path / "w.pt", 1, behaviour="planner", source=str(run))
+
+
+def test_the_sweep_engine_runs_an_offline_grid_and_counts_a_run_with_its_results_as_complete(
+    data_dir: Path, tmp_path: Path
+) -> None:
+    from flatwm.experiments.local import examine, run_local
+    from flatwm.experiments.spec import expand
+
+    spec = {
+        "name": "off",
+        "command": "offline",
+        "tasks": [TASK],
+        "seeds": [1],
+        "grid": {"sam.rho": [0.0, 1e-2]},
+        "overrides": {**TINY, **MEASURE, "updates": 3, "data_dir": str(data_dir)},
+    }
+    runs = expand(spec, tmp_path)
+    assert [r.budget() for r in runs] == [3, 3] and all(r.command == "offline" for r in runs)
+    outcomes = run_local(runs, threads_per_run=1, workers=1)
+    assert [o.status for o in outcomes] == ["complete", "complete"], [o.error for o in outcomes]
+    for r in runs:  # a committed study keeps its results, not its checkpoints
+        (r.run_dir / "checkpoint.pt").unlink()
+        assert examine(r.run_dir)[0] == "complete"
+    sharpened = json.loads((runs[1].run_dir / FINAL).read_text())
+    assert sharpened["sam"]["rho"] == 1e-2 and float(sharpened["last"]["fit_sam/perturbation_norm"]) > 0
+    with pytest.raises(ValueError, match="command must be one of train, offline, got 'ofline'"):
+        expand({**spec, "command": "ofline"}, tmp_path)
