@@ -335,6 +335,15 @@ def cmd_report(args: argparse.Namespace) -> int:
         print(f"flatwm report: warning: skipped {run_dir}: {problem}", file=sys.stderr)
         skipped.append(problem)
 
+    if args.offline:
+        from flatwm.report.offline import report
+
+        text = report([Path(p) for p in args.runs], out, skip)
+        (out / "index.html").write_text(to_html(text, "flatwm offline study"))
+        print(text)
+        print(f"wrote {out / 'report.md'}, {out / 'summary.csv'} and {out / 'index.html'}")
+        return 0
+
     records = load_runs([Path(p) for p in args.runs], skip)
     if not records:
         raise ConfigError(f"none of the {len(skipped)} run directories could be read: {skipped[0]}")
@@ -530,6 +539,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--treated", default="", help="the method tested for improvement (default: <agent>_sam, e.g. tdmpc2_sam)"
     )
     report.add_argument("--control", default="", help="the baseline (default: the runs' agent, e.g. tdmpc2)")
+    report.add_argument(
+        "--offline",
+        action="store_true",
+        help="report offline-study runs (flatwm offline): each radius against radius 0",
+    )
     for name, (_, text) in COMMANDS.items():
         p = sub.add_parser(name, help=text, description=text, add_help=False)
         p.add_argument("-h", "--help", action="store_true", help="show the keys this command takes")

@@ -1,0 +1,328 @@
+"""The offline study's report: what each SAM radius did to the world model, against radius 0.
+
+Runs (directories holding ``final.json``, from ``flatwm offline`` or a ``command: offline``
+sweep) are grouped by task and dataset; within a group by radius, seeds paired with radius 0's.
+Every quantity is the run's last measurement (after its last update). For each radius and
+quantity the table gives the mean over seeds ± SEM, and against radius 0 the mean paired
+difference with a paired t-test (one-tailed, H1: the radius lowers it, and two-tailed). Figures:
+held-out open-loop latent error against k per radius; lambda_max, held-out loss and the gap
+against the radius; the held-out consistency loss over updates.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections import defaultdict
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flatwm.report.stats import paired_t_test, sem
+from flatwm.train.offline import FINAL, LOG
+
+# (column of the last measurement, what the table calls it); lower is better for each
+QUANTITIES = (
+    ("heldout_consistency", "held-out consistency (H)"),
+    ("heldout_latent_1", "held-out latent err k=1"),
+    ("heldout_latent_{K}", "held-out latent err k={K}"),
+    ("heldout_reward_{K}", "held-out reward err k={K}"),
+    ("heldout_value_mae", "held-out value err, mean abs(Q - G)"),
+    ("gap_consistency", "gap consistency"),
+    ("gap_latent_{K}", "gap latent k={K}"),
+    ("train_lambda_max", "lambda_max train"),
+    ("heldout_lambda_max", "lambda_max held-out"),
+)
+
+
+@dataclass
+class OfflineRun:
+    path: Path
+    task: str
+    dataset: str
+    behaviour: str
+    rho: float
+    target: str
+    seed: int
+    open_loop: int
+    last: dict[str, float]
+    rows: list[dict[str, float]]
+    update_seconds: float
+    updates: int
+
+    @property
+    def group(self) -> tuple[str, str, str]:
+        return self.task, self.dataset, self.target
+
+
+def _floats(row: dict[str, str]) -> dict[str, float]:
+    out = {}
+    for k, v in row.items():
+        try:
+            out[k] = float(v)
+        except (TypeError, ValueError):
+            continue
+    return out
+
+
+def find_offline_runs(paths: list[Path], skip: Callable[[Path, str], None]) -> list[OfflineRun]:
+    """Every run directory with a ``final.json`` at or below ``paths``; an unreadable one is
+    passed to ``skip`` with the reason and left out."""
+    dirs = sorted(
+        {p.parent for path in paths for p in ([path / FINAL] if (path / FINAL).exists() else path.rglob(FINAL))}
+    )
+    runs = []
+    for d in dirs:
+        try:
+            final = json.loads((d / FINAL).read_text())
+            cfg = json.loads((d / "config.json").read_text())
+            with (d / LOG).open(newline="") as f:
+                rows = [_floats(r) for r in csv.DictReader(f)]
+            runs.append(
+                OfflineRun(
+                    d,
+                    final["task"],
+                    Path(final["dataset"]).stem,
+                    final["behaviour"],
+                    float(final["sam"]["rho"]),
+                    str(final["sam"]["target"]),
+                    int(final["seed"]),
+                    int(cfg["open_loop"]),
+                    _floats(final["last"]),
+                    rows,
+                    float(final["update_seconds"]),
+                    int(final["updates"]),
+                )
+            )
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            skip(d, f"{type(err).__name__}: {err}")
+    return runs
+
+
+def _key(column: str, K: int) -> str:
+    return column.replace("{K}", str(K))
+
+
+def _paired(runs: list[OfflineRun], base: list[OfflineRun], column: str) -> dict[str, Any] | None:
+    by_seed = {r.seed: r.last.get(column, math.nan) for r in base}
+    pairs = [(r.last.get(column, math.nan), by_seed[r.seed]) for r in runs if r.seed in by_seed]
+    pairs = [(a, b) for a, b in pairs if math.isfinite(a) and math.isfinite(b)]
+    if len(pairs) < 2:
+        return None
+    treated, control = [a for a, _ in pairs], [b for _, b in pairs]
+    t, p_lower = paired_t_test(control, treated)  # H1: control > treated, i.e. the radius lowers it
+    # t is nan when every pair is equal (no difference: p = 1 both ways), infinite when every pair differs alike
+    p_two = 1.0 if math.isnan(t) else min(1.0, 2 * min(p_lower, 1 - p_lower))
+    diff = float(np.mean(np.subtract(treated, control)))
+    rel = diff / abs(float(np.mean(control))) if np.mean(control) else math.nan
+    return {"n": len(pairs), "diff": diff, "rel": rel, "t": -t, "p_lower": p_lower, "p_two": p_two}
+
+
+def summary_rows(runs: list[OfflineRun]) -> list[dict[str, Any]]:
+    """One row per (task, dataset, target, radius, quantity): mean, SEM, seeds, and the paired test."""
+    groups: dict[tuple[str, str, str], dict[float, list[OfflineRun]]] = defaultdict(lambda: defaultdict(list))
+    for r in runs:
+        groups[r.group][r.rho].append(r)
+    out = []
+    for (task, dataset, target), by_rho in sorted(groups.items()):
+        base = by_rho.get(0.0, [])
+        K = min(r.open_loop for rs in by_rho.values() for r in rs)
+        base_time = float(np.mean([r.update_seconds / r.updates for r in base])) if base else math.nan
+        for rho, rs in sorted(by_rho.items()):
+            per_update = float(np.mean([r.update_seconds / r.updates for r in rs]))
+            for column, label in QUANTITIES:
+                col = _key(column, K)
+                values = [r.last.get(col, math.nan) for r in rs]
+                values = [v for v in values if math.isfinite(v)]
+                if not values:
+                    continue
+                test = _paired(rs, base, col) if rho > 0 else None
+                out.append(
+                    {
+                        "task": task,
+                        "dataset": dataset,
+                        "target": target,
+                        "rho": rho,
+                        "quantity": col,
+                        "label": _key(label, K),
+                        "mean": float(np.mean(values)),
+                        "sem": sem(values) if len(values) > 1 else math.nan,
+                        "seeds": len(values),
+                        "seconds_per_update": per_update,
+                        "time_ratio": per_update / base_time if base_time else math.nan,
+                        **({f"vs0_{k}": v for k, v in test.items()} if test else {}),
+                    }
+                )
+    return out
+
+
+def _fmt(x: float, digits: int = 3) -> str:
+    return "-" if not math.isfinite(x) else f"{x:.{digits}g}"
+
+
+def markdown(rows: list[dict[str, Any]], runs: list[OfflineRun]) -> str:
+    lines = []
+    keys = sorted({(r["task"], r["dataset"], r["target"]) for r in rows})
+    for task, dataset, target in keys:
+        mine = [r for r in rows if (r["task"], r["dataset"], r["target"]) == (task, dataset, target)]
+        some = next(x for x in runs if x.group == (task, dataset, target))
+        lines += [
+            f"### {task}, dataset `{dataset}`, SAM on {target}",
+            "",
+            f"Data: {some.behaviour}. Each cell: mean ± SEM over seeds after {some.updates} updates; "
+            "below it, against radius 0 paired by seed: the relative change, and p of a one-tailed paired "
+            "t-test that the radius lowers it (two-tailed p in brackets).",
+            "",
+        ]
+        radii = sorted({r["rho"] for r in mine})
+        labels = list(dict.fromkeys(r["label"] for r in mine))
+        lines.append("| quantity | " + " | ".join(f"rho={rho:g}" for rho in radii) + " |")
+        lines.append("|---|" + "---|" * len(radii))
+        for label in labels:
+            cells = []
+            for rho in radii:
+                r = next((x for x in mine if x["label"] == label and x["rho"] == rho), None)
+                if r is None:
+                    cells.append("-")
+                    continue
+                cell = f"{_fmt(r['mean'])} ± {_fmt(r['sem'], 2)} (n={r['seeds']})"
+                if "vs0_p_lower" in r:
+                    cell += f"<br>{100 * r['vs0_rel']:+.1f}%, p={_fmt(r['vs0_p_lower'], 2)} [{_fmt(r['vs0_p_two'], 2)}]"
+                cells.append(cell)
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        times = {r["rho"]: r for r in mine}
+        lines.append(
+            "| update time (s), ratio to rho=0 | "
+            + " | ".join(f"{times[rho]['seconds_per_update']:.3f} ({_fmt(times[rho]['time_ratio'])}x)" for rho in radii)
+            + " |"
+        )
+        lines.append("")
+    return "\n".join(lines)
+
+
+def figures(runs: list[OfflineRun], out: Path) -> list[Path]:
+    """The study's figures, one panel per (task, dataset, target)."""
+    from flatwm.report.plots import _pyplot
+
+    plt = _pyplot()
+    groups = sorted({r.group for r in runs})
+    paths = []
+
+    def panels(title: str):  # noqa: ANN202
+        fig, axes = plt.subplots(1, len(groups), figsize=(max(6.5, 4.3 * len(groups)), 3.6), squeeze=False)
+        fig.suptitle(title, fontsize=9)
+        return fig, axes[0]
+
+    def save(fig: Any, name: str) -> None:
+        fig.tight_layout()
+        fig.savefig(out / name, dpi=120)
+        plt.close(fig)
+        paths.append(out / name)
+
+    def by_rho(group: tuple[str, str, str]) -> dict[float, list[OfflineRun]]:
+        d: dict[float, list[OfflineRun]] = defaultdict(list)
+        for r in runs:
+            if r.group == group:
+                d[r.rho].append(r)
+        return dict(sorted(d.items()))
+
+    colours = plt.get_cmap("viridis")
+    fig, axes = panels("held-out open-loop latent error after training, mean ± SEM over seeds")
+    for ax, g in zip(axes, groups):
+        rhos = by_rho(g)
+        for i, (rho, rs) in enumerate(rhos.items()):
+            K = min(r.open_loop for r in rs)
+            ks = np.arange(1, K + 1)
+            y = np.array([[r.last[f"heldout_latent_{k}"] for k in ks] for r in rs])
+            c = "black" if rho == 0 else colours(i / max(len(rhos) - 1, 1))
+            ax.plot(ks, y.mean(0), color=c, label=f"rho={rho:g}")
+            if len(rs) > 1:
+                e = y.std(0, ddof=1) / math.sqrt(len(rs))
+                ax.fill_between(ks, y.mean(0) - e, y.mean(0) + e, color=c, alpha=0.15)
+        ax.set_title(f"{g[0]} ({g[1]})", fontsize=9)
+        ax.set_xlabel("open-loop steps k")
+        ax.set_ylabel("latent MSE vs encoded z_{t+k}")
+        ax.legend(fontsize=7)
+    save(fig, "error_vs_horizon.png")
+
+    for name, title, cols in (
+        (
+            "lambda_max_vs_radius.png",
+            "lambda_max of the consistency loss (dynamics weights)",
+            ("train_lambda_max", "heldout_lambda_max"),
+        ),
+        (
+            "heldout_loss_vs_radius.png",
+            "held-out consistency loss (training horizon) and gap",
+            ("heldout_consistency", "gap_consistency"),
+        ),
+    ):
+        fig, axes = panels(title + ", mean ± SEM")
+        for ax, g in zip(axes, groups):
+            rhos = by_rho(g)
+            positive = [rho for rho in rhos if rho > 0]
+            zero_at = min(positive) / 10 if positive else 1e-6
+            for col, style in zip(cols, ("o-", "s--")):
+                x = [rho if rho > 0 else zero_at for rho in rhos]
+                ys = [[r.last.get(col, math.nan) for r in rs] for rs in rhos.values()]
+                ax.errorbar(
+                    x,
+                    [np.mean(v) for v in ys],
+                    yerr=[sem(v) if len(v) > 1 else 0 for v in ys],
+                    fmt=style,
+                    capsize=3,
+                    label=col,
+                )
+            ax.set_xscale("log")
+            ax.set_title(f"{g[0]} ({g[1]})", fontsize=9)
+            ax.set_xlabel("SAM radius rho (leftmost point: rho=0)")
+            ax.legend(fontsize=7)
+        save(fig, name)
+
+    fig, axes = panels("held-out consistency loss over training, mean over seeds")
+    for ax, g in zip(axes, groups):
+        rhos = by_rho(g)
+        for i, (rho, rs) in enumerate(rhos.items()):
+            updates = sorted(set.intersection(*({row["update"] for row in r.rows} for r in rs)))
+            y = [
+                np.mean([next(row["heldout_consistency"] for row in r.rows if row["update"] == u) for r in rs])
+                for u in updates
+            ]
+            c = "black" if rho == 0 else colours(i / max(len(rhos) - 1, 1))
+            ax.plot(updates, y, color=c, label=f"rho={rho:g}")
+        ax.set_yscale("log")
+        ax.set_title(f"{g[0]} ({g[1]})", fontsize=9)
+        ax.set_xlabel("update")
+        ax.legend(fontsize=7)
+    save(fig, "heldout_curves.png")
+    return paths
+
+
+def write_summary_csv(rows: list[dict[str, Any]], path: Path) -> None:
+    columns = list(dict.fromkeys(k for r in rows for k in r))
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, columns, restval="")
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def report(paths: list[Path], out: Path, skip: Callable[[Path, str], None]) -> str:
+    """Write ``report.md``, ``summary.csv`` and the figures to ``out``; returns the markdown."""
+    runs = find_offline_runs(paths, skip)
+    if not runs:
+        raise ValueError(f"no offline run (a directory with {FINAL}) at or below {', '.join(map(str, paths))}")
+    out.mkdir(parents=True, exist_ok=True)
+    rows = summary_rows(runs)
+    write_summary_csv(rows, out / "summary.csv")
+    text = f"# flatwm offline study\n\n{len(runs)} runs from {', '.join(map(str, paths))}.\n\n" + markdown(rows, runs)
+    try:
+        for p in figures(runs, out):
+            text += f"\n![{p.stem}]({p.name})\n"
+    except ImportError:
+        text += "\n(no figures: matplotlib is not installed; pip install 'flatwm[report]')\n"
+    (out / "report.md").write_text(text)
+    return text

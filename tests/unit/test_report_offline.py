@@ -1,0 +1,88 @@
+"""The offline study's report on hand-written run directories: pairing by seed, the tests, the files."""
+
+from __future__ import annotations
+
+import json
+import math
+import statistics
+from pathlib import Path
+
+import pytest
+
+from flatwm.report.offline import find_offline_runs, report, summary_rows
+
+scipy_stats = pytest.importorskip("scipy.stats")
+
+K = 2
+
+
+def write_run(root: Path, rho: float, seed: int, consistency: float, lam: float) -> Path:
+    d = root / f"rho{rho:g}-seed{seed}"
+    d.mkdir(parents=True)
+    last = {"update": 10.0, "heldout_consistency": consistency, "heldout_lambda_max": lam, "train_lambda_max": lam / 2}
+    for k in range(1, K + 1):
+        last[f"heldout_latent_{k}"] = consistency * k
+        last[f"train_latent_{k}"] = consistency * k / 2
+    final = {
+        "task": "dmc/walker-run",
+        "dataset": "data/dmc-walker-run/random.pt",
+        "behaviour": "uniform random actions",
+        "sam": {"rho": rho, "target": "dynamics", "mode": "term"},
+        "seed": seed,
+        "updates": 10,
+        "update_seconds": 2.0 * (1 + rho),
+        "last": last,
+    }
+    (d / "final.json").write_text(json.dumps(final))
+    (d / "config.json").write_text(json.dumps({"open_loop": K}))
+    header = list(last)
+    first = {**last, "update": 0.0, "heldout_consistency": 1.0}
+    rows = [",".join(header), ",".join(str(first[h]) for h in header), ",".join(str(last[h]) for h in header)]
+    (d / "offline.csv").write_text("\n".join(rows) + "\n")
+    return d
+
+
+def test_each_radius_is_tested_against_radius_0_paired_by_seed(tmp_path: Path) -> None:
+    control, treated = [1.0, 2.0, 3.0], [0.5, 1.5, 2.9]
+    for seed, (c, t) in enumerate(zip(control, treated), start=1):
+        write_run(tmp_path, 0.0, seed, c, 10.0)
+        write_run(tmp_path, 0.1, seed, t, 10.0 + seed)  # lambda_max higher on every seed
+    write_run(tmp_path, 0.1, 9, 0.1, 1.0)  # a seed radius 0 lacks: not paired
+    rows = summary_rows(find_offline_runs([tmp_path], lambda p, why: None))
+    row = next(r for r in rows if r["rho"] == 0.1 and r["quantity"] == "heldout_consistency")
+    assert row["seeds"] == 4 and row["mean"] == pytest.approx(statistics.mean([*treated, 0.1]))
+    assert row["vs0_n"] == 3
+    diff = [t - c for t, c in zip(treated, control)]
+    assert row["vs0_diff"] == pytest.approx(statistics.mean(diff))
+    assert row["vs0_rel"] == pytest.approx(statistics.mean(diff) / statistics.mean(control))
+    expected = scipy_stats.ttest_rel(treated, control, alternative="less")
+    assert row["vs0_t"] == pytest.approx(expected.statistic)
+    assert row["vs0_p_lower"] == pytest.approx(expected.pvalue)
+    assert row["vs0_p_two"] == pytest.approx(scipy_stats.ttest_rel(treated, control).pvalue)
+    assert row["time_ratio"] == pytest.approx(1.1)
+    lam = next(r for r in rows if r["rho"] == 0.1 and r["quantity"] == "heldout_lambda_max")
+    assert lam["vs0_p_lower"] == pytest.approx(scipy_stats.ttest_rel([11, 12, 13], [10] * 3, alternative="less").pvalue)
+    base = next(r for r in rows if r["rho"] == 0.0 and r["quantity"] == "heldout_consistency")
+    assert "vs0_p_lower" not in base and base["sem"] == pytest.approx(statistics.stdev(control) / math.sqrt(3))
+
+
+def test_equal_pairs_give_p_1_and_the_report_writes_its_table_and_figures(tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    for seed in (1, 2):
+        write_run(runs, 0.0, seed, 1.0, 5.0)
+        write_run(runs, 1e-3, seed, 1.0, 5.0)
+    (runs / "broken").mkdir()
+    (runs / "broken" / "final.json").write_text("{")
+    skipped: list[str] = []
+    text = report([runs], tmp_path / "out", lambda p, why: skipped.append(str(p)))
+    rows = summary_rows(find_offline_runs([runs], lambda p, why: None))
+    same = next(r for r in rows if r["rho"] == 1e-3 and r["quantity"] == "heldout_consistency")
+    assert same["vs0_p_lower"] == 1.0 and same["vs0_p_two"] == 1.0
+    assert skipped == [str(runs / "broken")]
+    assert "| held-out consistency (H) | 1 ± 0 (n=2) | 1 ± 0 (n=2)<br>+0.0%, p=1 [1] |" in text
+    assert (tmp_path / "out" / "summary.csv").read_text().count("\n") == len(rows) + 1
+    pytest.importorskip("matplotlib")
+    for name in ("error_vs_horizon", "lambda_max_vs_radius", "heldout_loss_vs_radius", "heldout_curves"):
+        assert (tmp_path / "out" / f"{name}.png").stat().st_size > 1000
+    with pytest.raises(ValueError, match="no offline run"):
+        report([tmp_path / "out"], tmp_path / "o2", lambda p, why: None)
