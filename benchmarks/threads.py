@@ -7,7 +7,8 @@ core taken by a busy process: medians of update() and act(), each policy in a fr
 
 flatwm sets no policy: measured here, PASSIVE was slower than libgomp's default both idle and
 with a core taken (the JSON beside the results says by how much); one thread is what holds up
-on a busy machine (``threads=1``, a sweep's ``--threads 1``).
+on a busy machine (``threads=1``, a sweep's ``--threads 1``), and ``threads=-1`` (the governor of
+``flatwm.train.threads``, timed here as ``threads=-1``) chooses it when a core is taken.
 """
 
 from __future__ import annotations
@@ -33,7 +34,11 @@ from flatwm.agents.tdmpc2 import TDMPC2Agent, TDMPC2Config
 from flatwm.config import build
 from flatwm.train.allocator import keep_freed_memory
 threads, repeats = int(sys.argv[1]), int(sys.argv[2])
-torch.set_num_threads(threads)
+from flatwm.train import threads as governor
+from flatwm.train.run import set_threads
+set_threads(threads)
+if governor._ACTIVE is not None:
+    governor._ACTIVE.period = 1.0  # a short benchmark: re-decide every second
 keep_freed_memory()
 cfg = build(TDMPC2Config, {"task": "dmc/cartpole-swingup", "model_size": 1, "sam.rho": 0.0})
 torch.manual_seed(0)
@@ -43,6 +48,7 @@ out = {"update": [], "act": []}
 for i in range(repeats + 2):
     for name, fn in (("update", lambda: agent.update(buf.sample(rng))), ("act", lambda: agent.act(obs, False, False))):
         start = time.perf_counter(); fn(); took = time.perf_counter() - start
+        governor.tick()
         if i >= 2:
             out[name].append(took)
 print(json.dumps({k: statistics.median(v) for k, v in out.items()}))
@@ -76,7 +82,8 @@ def main() -> None:
             time.sleep(0.5)
         try:
             for name, policy in POLICIES.items():
-                for threads in (1, 2):
+                # threads=-1: flatwm's governor (flatwm.train.threads), under libgomp's default policy
+                for threads in (1, 2, -1) if name == "gomp-default" else (1, 2):
                     key = f"{load} | {name} | threads={threads}"
                     results[key] = _child(policy, threads, args.repeats)
                     print(f"{key}: update {results[key]['update']:.3f} s, act {results[key]['act']:.3f} s", flush=True)

@@ -199,7 +199,11 @@ class RunConfig:
     save_buffer: bool = option(True, "include the replay buffer in checkpoints (needed for an exact resume)")
     resume: bool = option(False, "continue the run in run_dir from its last checkpoint")
     device: str = option("auto", "auto (cuda when available), cpu, cuda or cuda:N")
-    threads: int = option(0, "torch intra-op threads; 0 leaves torch's default")
+    threads: int = option(
+        0,
+        "torch intra-op threads; 0 leaves torch's default; -1 follows the cores other processes leave free "
+        "(rechecked every 10 s: faster on a shared machine, but runs are then not bit-identical to each other)",
+    )
     progress: bool = option(True, "show a progress bar")
     enable_wandb: bool = option(False, "also log to Weights & Biases (needs wandb installed)")
     wandb_project: str = option("flatwm", "W&B project")
@@ -222,7 +226,7 @@ class RunConfig:
                 "eval_freq": at_least(1),
                 "eval_episodes": at_least(1),
                 "checkpoint_freq": at_least(0),
-                "threads": at_least(0),
+                "threads": (lambda v: v >= -1, ">= 1, 0 (torch's default) or -1 (follow the free cores)"),
                 "divergence_guard": at_least(0),
             },
         )

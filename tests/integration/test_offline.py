@@ -142,3 +142,19 @@ def test_the_sweep_engine_runs_an_offline_grid_and_counts_a_run_with_its_results
     assert sharpened["sam"]["rho"] == 1e-2 and float(sharpened["last"]["fit_sam/perturbation_norm"]) > 0
     with pytest.raises(ValueError, match="command must be one of train, offline, got 'ofline'"):
         expand({**spec, "command": "ofline"}, tmp_path)
+
+
+@pytest.mark.slow  # an online run first; the default suite covers collect's other behaviours
+def test_a_replay_dataset_holds_an_online_runs_episodes_in_the_order_stored(tmp_path: Path) -> None:
+    from flatwm.agents.tdmpc2 import TDMPC2Config
+    from flatwm.train import checkpoint
+    from flatwm.train.run import train
+
+    run = train(build(TDMPC2Config, {**TINY_TDMPC2, "task": TASK, "run_dir": str(tmp_path / "online"), "threads": 1}))
+    data = datasets.collect(TASK, tmp_path / "replay.pt", 1, behaviour="replay", source=str(run))
+    stored = checkpoint.load(run / checkpoint.CHECKPOINT)["buffer"]["episodes"]
+    assert len(data["episodes"]) == len(stored) >= 1 and "replay of the TD-MPC2 run" in data["behaviour"]
+    for a, b in zip(data["episodes"], stored):
+        torch.testing.assert_close(a["obs"], b["obs"], rtol=0, atol=0)
+    offline = train_offline(offline_cfg(tmp_path, tmp_path / "off", dataset=str(tmp_path / "replay.pt"), updates=3))
+    assert json.loads((offline / FINAL).read_text())["behaviour"] == data["behaviour"]

@@ -33,7 +33,7 @@ from flatwm.buffers import EpisodeBuffer
 from flatwm.buffers.datasets import entry, stack
 from flatwm.config import RunConfig, to_dict
 from flatwm.envs import Env
-from flatwm.train import checkpoint
+from flatwm.train import checkpoint, threads
 from flatwm.train.logging import RunLogger
 from flatwm.train.seeding import global_rng_state, set_global_rng_state
 from flatwm.train.video import write_mp4
@@ -350,6 +350,7 @@ class Trainer:
                     self.state.train_metrics, self.cfg.divergence_guard, f"step {self.state.step}", self.checkpoint_path
                 )
                 burst.update(1)
+                threads.tick()
         bar.close()
         return self._step_bar(min(self.state.step, self.cfg.steps))
 
@@ -405,6 +406,7 @@ class Trainer:
                 elif s.step > self.seed_steps:
                     s.train_metrics = self.agent.update(self.buffer.sample(self.rng))
                     check_divergence(s.train_metrics, self.cfg.divergence_guard, f"step {s.step}", self.checkpoint_path)
+                threads.tick()
                 s.step += 1
                 if s.step <= cfg.steps:
                     bar.update(1)

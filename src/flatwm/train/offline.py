@@ -32,12 +32,12 @@ from flatwm.buffers import EpisodeBuffer, datasets
 from flatwm.config import ConfigError, at_least, check_ranges, option, to_dict
 from flatwm.diagnostics.heldout import Windows, fixed_windows, rollout_errors, value_errors
 from flatwm.envs import make
-from flatwm.train import checkpoint
+from flatwm.train import checkpoint, threads
 from flatwm.train.allocator import keep_freed_memory
 from flatwm.train.lock import hold_run_lock
 from flatwm.train.logging import CSVLog
 from flatwm.train.loop import check_divergence, write_run_files
-from flatwm.train.run import clear_run_files, plan_start, resolve_device
+from flatwm.train.run import clear_run_files, plan_start, resolve_device, set_threads
 from flatwm.train.seeding import global_rng_state, set_global_rng_state, set_seed
 
 LOG = "offline.csv"
@@ -131,8 +131,7 @@ class OfflineTrainer:
         self.device = resolve_device(cfg.device)
         if self.device.type == "cpu":
             keep_freed_memory()
-        if cfg.threads > 0:
-            torch.set_num_threads(cfg.threads)
+        set_threads(cfg.threads)
         set_seed(cfg.seed)
         env = make(cfg.task, cfg.seed, cfg.env_import)  # the agent's shapes, episode length and termination head
         try:
@@ -211,6 +210,7 @@ class OfflineTrainer:
                 info, cfg.divergence_guard, f"update {agent.updates}", self.run_dir / checkpoint.CHECKPOINT
             )
             self._losses.append(info)
+            threads.tick()
             if bar is not None:
                 bar.update(1)
             n = agent.updates

@@ -35,13 +35,22 @@ def resolve_device(name: str) -> torch.device:
     return device
 
 
+def set_threads(threads: int) -> None:
+    """``threads`` > 0: that many; 0: torch's default; -1: follow the free cores (flatwm.train.threads)."""
+    if threads > 0:
+        torch.set_num_threads(threads)
+    elif threads == -1:
+        from flatwm.train.threads import follow_free_cores
+
+        follow_free_cores()
+
+
 def setup(cfg: Any) -> tuple[Any, Any, torch.device]:
     """Device, threads and seeds from ``cfg``, then its environment and a fresh agent."""
     device = resolve_device(cfg.device)
     if device.type == "cpu":
         keep_freed_memory()
-    if cfg.threads > 0:
-        torch.set_num_threads(cfg.threads)
+    set_threads(cfg.threads)
     set_seed(cfg.seed)
     env = make(cfg.task, cfg.seed, cfg.env_import)
     return env, agent_module(cfg.agent).make_agent(cfg, env, device), device

@@ -27,7 +27,7 @@ import torch
 from torch import Tensor
 
 from flatwm.buffers import StreamBuffer
-from flatwm.train import checkpoint
+from flatwm.train import checkpoint, threads
 from flatwm.train.logging import RunLogger
 from flatwm.train.loop import check_divergence, evaluate_and_log, open_logger, restore_loop, save_loop
 
@@ -144,6 +144,7 @@ class StreamTrainer:
                     for _ in range(cfg.train_ratio):
                         s.train_metrics = self.agent.update(self.buffer.sample(self.rng, cfg.batch_size))
                         check_divergence(s.train_metrics, cfg.divergence_guard, f"step {s.step}", self.checkpoint_path)
+                        threads.tick()
                     s.step += 1
                     bar.update(1)
                     if s.step % cfg.eval_freq == 0:
