@@ -71,7 +71,11 @@ BAD_VALUES = [
     (TDMPC2Config, {"eval_episodes": 0}, "eval_episodes must be >= 1"),
     (TDMPC2Config, {"checkpoint_freq": -5}, "checkpoint_freq must be >= 0"),
     (TDMPC2Config, {"seed_steps": -7}, "seed_steps must be >= 1, or -1"),
-    (TDMPC2Config, {"threads": -2}, "threads must be >= 0"),
+    (
+        TDMPC2Config,
+        {"threads": -2},
+        r"threads must be >= 1, 0 \(torch.s default\) or -1 \(follow the free cores\), got -2",
+    ),
     (TDMPC2Config, {"discount_min": 2}, r"discount_min must be in \[0, 1\]"),
     (TDMPC2Config, {"discount_min": 0.99, "discount_max": 0.9}, r"discount_max must be in \[0.99, 1\]"),
     (TDMPC2Config, {"lr": float("nan")}, "lr must be > 0, got nan"),
