@@ -136,7 +136,6 @@ class OfflineTrainer:
         env = make(cfg.task, cfg.seed, cfg.env_import)  # the agent's shapes, episode length and termination head
         try:
             self.agent = make_agent(cfg, env, self.device)
-            self.episode_length = env.max_episode_steps
         finally:
             env.close()
         capacity = sum(int(ep["obs"].shape[0]) for ep in self.train_eps)
