@@ -1,22 +1,27 @@
-"""TD-MPC2 trained for real on dm_control (and Gymnasium) at tiny sizes: files, determinism, resume."""
+"""TD-MPC2 trained for real on dm_control (and Gymnasium) at tiny sizes: files, determinism, resume.
+
+The tests about the training loop itself (determinism, resume) run on a Gymnasium Pendulum cut
+at 50-step episodes (tests/integration/tiny.py): its seeding and pretraining burst are a tenth of
+a dm_control task's. One dm_control run with SAM off serves the smoke test and the CLI's eval."""
 
 from __future__ import annotations
 
 import csv
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 
 pytest.importorskip("dm_control")
+pytest.importorskip("gymnasium")
 
-from tiny import TINY_TDMPC2  # noqa: E402
+from tiny import TINY_SHORT, TINY_TDMPC2  # noqa: E402
 
+from flatwm import cli  # noqa: E402
 from flatwm.agents.tdmpc2 import TDMPC2Agent, TDMPC2Config  # noqa: E402
 from flatwm.config import build  # noqa: E402
+from flatwm.envs import make  # noqa: E402
 from flatwm.train import checkpoint  # noqa: E402
 from flatwm.train.run import train  # noqa: E402
 
@@ -28,11 +33,17 @@ TINY = {
     "checkpoint_freq": 500,
     "threads": 1,
 }
+# 50 random steps, a burst of 50 updates, 100 more steps each with an update; an evaluation every 50
+SHORT = {**TINY_SHORT, "eval_freq": 50, "eval_episodes": 1, "checkpoint_freq": 100, "threads": 1}
 CLOCK = {"elapsed_time", "steps_per_second"}
 
 
 def config(run_dir: Path, **overrides) -> TDMPC2Config:
     return build(TDMPC2Config, {**TINY, "run_dir": str(run_dir), **overrides})
+
+
+def short(run_dir: Path, **overrides) -> TDMPC2Config:
+    return build(TDMPC2Config, {**SHORT, "run_dir": str(run_dir), **overrides})
 
 
 def rows(path: Path) -> list[dict[str, str]]:
@@ -44,11 +55,19 @@ def final_weights(run_dir: Path) -> dict[str, torch.Tensor]:
     return checkpoint.load(run_dir / checkpoint.CHECKPOINT)["agent"]["model"]
 
 
-# SAM off and on (the paper's target) in the default suite; the other targets and modes, whose
+@pytest.fixture(scope="module")
+def sam_off_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One finished dm_control run with SAM off: the smoke test's first variant, and the
+    checkpoint that the CLI test evaluates (neither writes into it)."""
+    return train(config(tmp_path_factory.mktemp("sam_off") / "run", **{"sam.rho": 0.0}))
+
+
+# SAM off (on dm_control) and on (the paper's target; on the short Gymnasium task, which also
+# covers a gym task's termination head) in the default suite; the other targets and modes, whose
 # updates tests/unit/test_tdmpc2_update.py checks against a naive SAM, train here in make test-slow
 SAM_VARIANTS = [
     {"sam.rho": 0.0},
-    {"sam.rho": 1e-3, "sam.target": "dynamics"},
+    {"sam.rho": 1e-3, "sam.target": "dynamics", **SHORT},
     *(
         pytest.param(v, marks=pytest.mark.slow)
         for v in (
@@ -62,20 +81,32 @@ SAM_VARIANTS = [
 ]
 
 
-@pytest.mark.parametrize("variant", SAM_VARIANTS, ids=lambda v: "-".join(f"{k}={x}" for k, x in v.items()))
-def test_smoke_training_writes_every_file(tmp_path: Path, variant: dict) -> None:
-    run_dir = train(config(tmp_path / "run", **variant))
+def variant_id(v: dict) -> str:
+    return "-".join(f"{k}={x}" for k, x in v.items() if k.startswith("sam.")) + ("-gym" if "env_import" in v else "")
+
+
+@pytest.mark.parametrize("variant", SAM_VARIANTS, ids=variant_id)
+def test_smoke_training_writes_every_file(tmp_path: Path, variant: dict, request: pytest.FixtureRequest) -> None:
+    if variant == {"sam.rho": 0.0}:
+        run_dir = request.getfixturevalue("sam_off_run")
+    else:
+        run_dir = train(config(tmp_path / "run", **variant))
+    cfg = {**TINY, **variant}
     for name in ("config.json", "meta.json", "eval.csv", "train.csv", "value_error.csv", "checkpoint.pt"):
         assert (run_dir / name).exists(), name
     evals = rows(run_dir / "eval.csv")
-    assert [r["step"] for r in evals] == ["0", "1000"]
-    assert all(float(r["episode_reward"]) >= 0 and r["seed"] == "1" for r in evals)
+    expected = [str(s) for s in range(0, cfg["steps"] + 1, cfg["eval_freq"])]
+    assert [r["step"] for r in evals] == expected and len(expected) >= 2
+    assert all(float(r["episode_reward"]) >= 0 or cfg["task"] != TINY["task"] for r in evals)
+    assert all(r["seed"] == "1" for r in evals)
     train_rows = rows(run_dir / "train.csv")
     assert train_rows and float(train_rows[-1]["consistency_loss"]) >= 0
     sam_on = variant["sam.rho"] > 0
     assert ("sam/perturbation_norm" in train_rows[-1]) == sam_on
+    # episodic=auto: gym tasks may terminate, so they train a termination head; dm_control's do not
+    assert ("termination_loss" in train_rows[-1]) == cfg["task"].startswith("gym/")
     values = rows(run_dir / "value_error.csv")
-    assert len(values) == 2 and all(
+    assert len(values) == len(expected) and all(
         abs(float(v["v_hat"]) - float(v["v_mc"])) == pytest.approx(float(v["abs_error"])) for v in values
     )
     saved = json.loads((run_dir / "config.json").read_text())
@@ -83,75 +114,85 @@ def test_smoke_training_writes_every_file(tmp_path: Path, variant: dict) -> None
     meta = json.loads((run_dir / "meta.json").read_text())
     assert meta["device"] == "cpu" and meta["packages"]["torch"] and meta["description"]["parameters"]["total"] > 0
     state = checkpoint.load(run_dir / checkpoint.CHECKPOINT)
-    assert state["loop"]["complete"] and state["loop"]["step"] == 1001
+    assert state["loop"]["complete"] and state["loop"]["step"] == cfg["steps"] + 1
 
 
 def test_same_seed_same_run(tmp_path: Path) -> None:
-    a = train(config(tmp_path / "a"))
-    b = train(config(tmp_path / "b"))
-    assert rows(a / "eval.csv") == rows(b / "eval.csv")
+    a = train(short(tmp_path / "a"))
+    b = train(short(tmp_path / "b"))
+    assert rows(a / "eval.csv") == rows(b / "eval.csv") and rows(a / "train.csv") == rows(b / "train.csv")
     wa, wb = final_weights(a), final_weights(b)
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
-    c = train(config(tmp_path / "c", seed=2))
+    c = train(short(tmp_path / "c", seed=2))
     assert rows(c / "eval.csv") != rows(a / "eval.csv")
 
 
 def test_killed_run_resumes_to_the_same_result(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    settings = {"steps": 1100, "checkpoint_freq": 500, "eval_freq": 500}
-    whole = train(config(tmp_path / "whole", **settings))
+    # checkpoints at steps 100 and 150 (the end); the burst of 50 updates comes at step 50, so
+    # the run is cut with a trained agent and optimiser to restore, not only the replay
+    whole = train(short(tmp_path / "whole"))
 
     calls = {"n": 0}
     original = TDMPC2Agent.update
 
     def dies(self: TDMPC2Agent, batch: dict) -> dict:
         calls["n"] += 1
-        if calls["n"] == 650:  # step 650: after the checkpoint at step 500 and its evaluation
+        if calls["n"] == 120:  # step 120: after the checkpoint at step 100 and its evaluation
             raise KeyboardInterrupt("killed")
         return original(self, batch)
 
     monkeypatch.setattr(TDMPC2Agent, "update", dies)
     with pytest.raises(KeyboardInterrupt):
-        train(config(tmp_path / "cut", **settings))
+        train(short(tmp_path / "cut"))
     monkeypatch.setattr(TDMPC2Agent, "update", original)
     cut = tmp_path / "cut"
-    assert checkpoint.load(cut / checkpoint.CHECKPOINT)["loop"]["step"] == 500
-    assert [r["step"] for r in rows(cut / "eval.csv")] == ["0", "500"]  # written after the checkpoint
+    assert checkpoint.load(cut / checkpoint.CHECKPOINT)["loop"]["step"] == 100
+    assert [r["step"] for r in rows(cut / "eval.csv")] == ["0", "50", "100"]  # written after the checkpoint
 
     with pytest.raises(FileExistsError, match="resume=true"):
-        train(config(cut, **settings))
-    train(config(cut, resume=True, **settings))
+        train(short(cut))
+    train(short(cut, resume=True))
     assert rows(cut / "eval.csv") == rows(whole / "eval.csv")
     assert rows(cut / "value_error.csv") == rows(whole / "value_error.csv")
     assert rows(cut / "train.csv") == rows(whole / "train.csv")
     wa, wb = final_weights(whole), final_weights(cut)
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
     with pytest.raises(ValueError, match="differs from the checkpoint"):
-        train(config(cut, resume=True, **{**settings, "lr": 1e-3}))
+        train(short(cut, resume=True, lr=1e-3))
 
 
-def test_gym_task_with_terminations_trains(tmp_path: Path) -> None:
-    pytest.importorskip("gymnasium")
-    run_dir = train(
-        config(tmp_path / "gym", task="gym/Pendulum-v1", seed_steps=200, steps=400, eval_freq=200, checkpoint_freq=0)
-    )
-    assert [r["step"] for r in rows(run_dir / "eval.csv")] == ["0", "200", "400"]
-    assert "termination_loss" in rows(run_dir / "train.csv")[-1]  # episodic=auto: gym tasks may terminate
+def test_dmc_environment_generator_round_trips() -> None:
+    """What a resumed dm_control run restores of its environment (the resume test runs on Gymnasium):
+    the task's generator, so the resets after a restore repeat those after the save."""
+    env = make("dmc/cartpole-swingup", 3)
+    env.reset()
+    for _ in range(5):
+        env.step(torch.zeros(env.action_dim))
+    state = env.rng_state()
+    after = [env.reset() for _ in range(2)]
+    env.set_rng_state(state)
+    again = [env.reset() for _ in range(2)]
+    assert all(torch.equal(x, y) for x, y in zip(after, again)) and not torch.equal(after[0], after[1])
+    env.close()
 
 
-def test_cli_describe_eval_and_errors(tmp_path: Path) -> None:
-    def flatwm(*args: str) -> subprocess.CompletedProcess:
-        return subprocess.run([sys.executable, "-m", "flatwm", *args], capture_output=True, text=True, timeout=600)
+def test_cli_describe_eval_and_errors(sam_off_run: Path, capsys: pytest.CaptureFixture) -> None:
+    # in this process: `python -m flatwm` itself is run as a subprocess by test_cli_and_example.py
+    def flatwm(*args: str) -> tuple[int, str, str]:
+        code = cli.main(list(args))
+        out, err = capsys.readouterr()
+        return code, out, err
 
-    out = flatwm("describe", "agent=tdmpc2", "task=dmc/dog-run", "model_size=5")
-    assert out.returncode == 0, out.stderr
-    described = json.loads(out.stdout)
+    code, out, err = flatwm("describe", "agent=tdmpc2", "task=dmc/dog-run", "model_size=5")
+    assert code == 0, err
+    described = json.loads(out)
     assert (described["obs_dim"], described["action_dim"]) == (223, 38)
     assert described["parameters"]["total"] == 5_159_082 and described["mppi_iterations"] == 8
 
-    run_dir = train(config(tmp_path / "run"))
-    out = flatwm("eval", f"checkpoint={run_dir}", "eval_episodes=1")
-    assert out.returncode == 0, out.stderr
-    result = json.loads(out.stdout)
+    run_dir = sam_off_run
+    code, out, err = flatwm("eval", f"checkpoint={run_dir}", "eval_episodes=1")
+    assert code == 0, err
+    result = json.loads(out)
     assert result["step"] == 1001 and len(result["value_error"]) == 1 and result["episode_length"] == 500
 
     for args, message in (
@@ -161,14 +202,11 @@ def test_cli_describe_eval_and_errors(tmp_path: Path) -> None:
         (("eval",), "needs checkpoint=PATH"),
         (("train", f"run_dir={run_dir}", *[f"{k}={v}" for k, v in TINY.items()]), "already holds a run"),
     ):
-        out = flatwm(*args)
-        assert out.returncode == 2 and message in out.stderr, (args, out.stderr)
+        code, _, err = flatwm(*args)
+        assert code == 2 and message in err, (args, err)
     assert checkpoint.load(run_dir / checkpoint.CHECKPOINT)["loop"]["complete"]  # nothing lost
 
 
 def test_gym_task_needs_a_box_action_space() -> None:
-    pytest.importorskip("gymnasium")
-    from flatwm.envs import make
-
     with pytest.raises(ValueError, match=r"gym/CartPole-v1 has a Discrete action space"):
         make("gym/CartPole-v1", 0)

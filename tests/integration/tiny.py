@@ -1,5 +1,6 @@
 """A TD-MPC2 small enough to train in seconds, for the integration tests (a module of its own
-name: the unit tests' conftest would shadow one imported from ``conftest``)."""
+name: the unit tests' conftest would shadow one imported from ``conftest``), and a short-episode
+Gymnasium task for the tests that are about the training loop rather than an environment."""
 
 # model_size 1 narrowed, MPPI and batches shrunk; seeding one 500-step episode, as few as training allows
 TINY_TDMPC2 = {
@@ -16,3 +17,23 @@ TINY_TDMPC2 = {
     "steps": 1000,
     "progress": False,
 }
+
+# Gymnasium's Pendulum (the real simulator) cut at 50 steps: the seeding, and so the pretraining
+# burst, of a run shrink with the episode. Registered when this module is imported, so a sweep's
+# worker processes get it through ``env.import=tiny`` (tests/integration is on their sys.path:
+# spawned workers inherit the parent's; Ray's need PYTHONPATH).
+SHORT_EPISODE = 50
+SHORT_TASK = "gym/FlatwmShortPendulum-v0"
+try:
+    import gymnasium
+except ImportError:  # the tests that use it skip without gymnasium
+    pass
+else:
+    if SHORT_TASK.removeprefix("gym/") not in gymnasium.envs.registry:
+        gymnasium.register(
+            id=SHORT_TASK.removeprefix("gym/"),
+            entry_point="gymnasium.envs.classic_control.pendulum:PendulumEnv",
+            max_episode_steps=SHORT_EPISODE,
+        )
+# seeding one 50-step episode: 50 random steps, a burst of 50 updates, then one update per step
+TINY_SHORT = {**TINY_TDMPC2, "task": SHORT_TASK, "env_import": "tiny", "seed_steps": SHORT_EPISODE, "steps": 150}
