@@ -1,16 +1,20 @@
-"""Sweeps run for real: a tiny 2 x 2 grid through the local pool and through a local Ray."""
+"""Sweeps run for real: a tiny 2 x 2 grid through the local pool and through a local Ray.
+
+The good runs train on the 50-step Pendulum of tests/integration/tiny.py (imported by each worker
+through env.import=tiny): the sweep's machinery, not an environment, is under test here."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from pathlib import Path
 
 import pytest
 
 pytest.importorskip("dm_control")
 
-from tiny import TINY_TDMPC2  # noqa: E402
+from tiny import SHORT_TASK, TINY_SHORT  # noqa: E402
 
 from flatwm.agents.tdmpc2 import TDMPC2Agent  # noqa: E402
 from flatwm.experiments import expand  # noqa: E402
@@ -18,12 +22,14 @@ from flatwm.experiments.local import execute, progress_table, run_local, run_sta
 from flatwm.experiments.spec import Run  # noqa: E402
 from flatwm.train import checkpoint  # noqa: E402
 
-TINY = {**TINY_TDMPC2, "eval_freq": 1000, "eval_episodes": 1, "checkpoint_freq": 500}
+# 50 random steps, a burst of 50 updates, then 100 steps each with an update; a checkpoint at step 100
+TINY = {**TINY_SHORT, "eval_freq": 100, "eval_episodes": 1, "checkpoint_freq": 100}
+INTEGRATION = Path(__file__).resolve().parent  # where tiny.py is, for Ray's workers
 SPEC = {
     "name": "tiny",
     "agent": "tdmpc2",
     # the second task does not exist: its runs fail when they start, and must not stop the others
-    "tasks": ["dmc/cartpole-swingup", "dmc/no-such-task"],
+    "tasks": [SHORT_TASK, "dmc/no-such-task"],
     "seeds": [1],
     "variants": [{"name": "base", "overrides": {"sam.rho": 0.0}}, {"name": "sam", "overrides": {"sam.rho": 1e-3}}],
     "overrides": TINY,
@@ -32,7 +38,7 @@ SPEC = {
 
 def interrupt_after_checkpoint(run: Run, monkeypatch: pytest.MonkeyPatch, at_update: int) -> None:
     """Run ``run`` afresh in this process and kill it at its ``at_update``-th update, after its
-    step-500 checkpoint: it is left resumable."""
+    step-100 checkpoint: it is left resumable."""
     for name in list(run.run_dir.iterdir()):
         name.unlink()
     calls = {"n": 0}
@@ -67,12 +73,12 @@ def test_local_sweep_isolates_failures_skips_and_resumes(tmp_path: Path, monkeyp
     )
     # the live table: every unfinished run with its step out of its budget
     # (the first table: it comes before any run finished, whatever the order the workers end in)
-    assert tables and tables[0].startswith("progress: ") and "dmc/cartpole-swingup" in tables[0]
+    assert tables and tables[0].startswith("progress: ") and SHORT_TASK in tables[0]
     assert f"/{steps[runs[0].id]:<9d}" in tables[0]
     by_task = {}
     for o in outcomes:
         by_task.setdefault(o.run.task, []).append(o)
-    assert [o.status for o in by_task["dmc/cartpole-swingup"]] == ["complete", "complete"]
+    assert [o.status for o in by_task[SHORT_TASK]] == ["complete", "complete"]
     assert all(
         o.status == "failed" and o.attempts == 2 and "unknown task" in o.error for o in by_task["dmc/no-such-task"]
     )
@@ -86,10 +92,10 @@ def test_local_sweep_isolates_failures_skips_and_resumes(tmp_path: Path, monkeyp
     assert len(seen) == 4
 
     # a second invocation skips what is complete; a run interrupted after a checkpoint resumes
-    good = [r for r in runs if r.task == "dmc/cartpole-swingup"]
+    good = [r for r in runs if r.task == SHORT_TASK]
     interrupted = good[0]
     stamp = (interrupted.run_dir / "eval.csv").read_text()
-    interrupt_after_checkpoint(interrupted, monkeypatch, at_update=600)
+    interrupt_after_checkpoint(interrupted, monkeypatch, at_update=120)
     again = run_local(good, workers=1, threads_per_run=1)
     assert sorted(o.status for o in again) == ["complete", "skipped"]
     assert (interrupted.run_dir / "eval.csv").read_text().split("\n")[0] == stamp.split("\n")[0]
@@ -100,19 +106,20 @@ def test_ray_sweep_isolates_failures_skips_and_resumes(tmp_path: Path, monkeypat
     pytest.importorskip("ray")
     from flatwm.experiments.ray import run_ray
 
-    spec = {**SPEC, "overrides": {**TINY, "steps": 600, "eval_freq": 500}}
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(INTEGRATION), os.environ.get("PYTHONPATH", "")]))
+    spec = {**SPEC, "overrides": {**TINY, "steps": 120, "eval_freq": 100}}
     runs = expand(spec, tmp_path)
     outcomes = run_ray(runs, threads_per_run=1, retries=0)
     status = {o.run.id: o.status for o in outcomes}
-    good = [r for r in runs if r.task == "dmc/cartpole-swingup"]
+    good = [r for r in runs if r.task == SHORT_TASK]
     assert [status[r.id] for r in good] == ["complete", "complete"]  # the failing runs stopped nothing
     for r in runs:
         if r.task == "dmc/no-such-task":
             assert status[r.id] == "failed" and "unknown task" in (r.run_dir / "failure.txt").read_text()
 
-    # a run killed after its step-500 checkpoint; the second invocation resumes it, skips the other
+    # a run killed after its step-100 checkpoint; the second invocation resumes it, skips the other
     interrupted = good[0]
-    interrupt_after_checkpoint(interrupted, monkeypatch, at_update=550)
+    interrupt_after_checkpoint(interrupted, monkeypatch, at_update=110)
     again = {o.run.id: o.status for o in run_ray(good, threads_per_run=1)}
     assert again == {good[0].id: "complete", good[1].id: "skipped"}
     assert checkpoint.load(interrupted.run_dir / checkpoint.CHECKPOINT)["loop"]["complete"]
