@@ -6,8 +6,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -34,8 +32,8 @@ TINY = {
     "blocks": 1,
     "cpc_steps": 4,
     "prefill": 20,
-    "steps": 200,
-    "eval_freq": 200,
+    "steps": 48,
+    "eval_freq": 48,
     "eval_episodes": 1,
     "checkpoint_freq": 0,
     "progress": False,
@@ -51,20 +49,33 @@ def config(run_dir: Path, **overrides: object) -> TwisterConfig:
     return build(TwisterConfig, {**TINY, "run_dir": str(run_dir), **overrides})
 
 
+# checkpoints at step 32 (mid-episode) and at the end; the resume test cuts a run after the first
+RESUMABLE = {"sam.rho": 0.0, "checkpoint_freq": 32}
+
+
+@pytest.fixture(scope="module")
+def sam_off_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One finished run with SAM off: the smoke test's first variant, the whole run the resume test
+    compares against, and (a copy of it) the run diagnosed."""
+    return train(config(tmp_path_factory.mktemp("twister") / "whole", **RESUMABLE))
+
+
 def rows(path: Path) -> list[dict[str, str]]:
     with path.open() as f:
         return [{k: v for k, v in r.items() if k not in CLOCK} for r in csv.DictReader(f)]
 
 
 @pytest.mark.parametrize("rho", [0.0, 1e-3])
-def test_tiny_twister_trains_on_pong_with_sam_off_and_on(tmp_path: Path, rho: float) -> None:
-    run_dir = train(config(tmp_path / "run", **{"sam.rho": rho}))
+def test_tiny_twister_trains_on_pong_with_sam_off_and_on(
+    tmp_path: Path, rho: float, request: pytest.FixtureRequest
+) -> None:
+    run_dir = request.getfixturevalue("sam_off_run") if rho == 0 else train(config(tmp_path / "run", **{"sam.rho": rho}))
     for name in ("config.json", "meta.json", "eval.csv", "train.csv", "value_error.csv", checkpoint.CHECKPOINT):
         assert (run_dir / name).exists(), name
     meta = json.loads((run_dir / "meta.json").read_text())
     assert meta["description"]["parameters"]["world_model"] > 0
     (ev,) = rows(run_dir / "eval.csv")
-    assert ev["step"] == "200" and ev["env_step"] == str(200 + PREFILL_STEPS) and ev["updates"] == "200"
+    assert ev["step"] == "48" and ev["env_step"] == str(48 + PREFILL_STEPS) and ev["updates"] == "48"
     assert -21 <= float(ev["episode_reward"]) <= 21
     assert float(ev["episode_hns"]) == pytest.approx((float(ev["episode_reward"]) + 20.7) / 35.3)
     last = rows(run_dir / "train.csv")[-1]
@@ -103,16 +114,18 @@ def test_a_run_of_short_episodes_makes_its_updates_evaluates_on_cadence_and_evic
     assert evals == [("16", "16"), ("32", "32"), ("48", "48")]
 
 
-def test_killed_run_resumes_to_the_same_result(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    settings = {"steps": 160, "checkpoint_freq": 100, "eval_freq": 160}
-    whole = train(config(tmp_path / "whole", **settings))
+def test_killed_run_resumes_to_the_same_result(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, sam_off_run: Path
+) -> None:
+    settings = RESUMABLE
+    whole = sam_off_run
 
     calls = {"n": 0}
     original = TwisterAgent.update
 
     def dies(self: TwisterAgent, batch: dict) -> dict:
         calls["n"] += 1
-        if calls["n"] == 110:  # after the mid-episode checkpoint at step 100
+        if calls["n"] == 40:  # after the mid-episode checkpoint at step 32
             raise KeyboardInterrupt("killed")
         return original(self, batch)
 
@@ -121,7 +134,7 @@ def test_killed_run_resumes_to_the_same_result(tmp_path: Path, monkeypatch: pyte
         train(config(tmp_path / "cut", **settings))
     monkeypatch.setattr(TwisterAgent, "update", original)
     cut = tmp_path / "cut"
-    assert checkpoint.load(cut / checkpoint.CHECKPOINT)["loop"]["step"] == 100
+    assert checkpoint.load(cut / checkpoint.CHECKPOINT)["loop"]["step"] == 32
     train(config(cut, resume=True, **settings))
     for name in ("eval.csv", "value_error.csv", "train.csv"):
         assert rows(cut / name) == rows(whole / name), name
@@ -133,35 +146,37 @@ def test_killed_run_resumes_to_the_same_result(tmp_path: Path, monkeypatch: pyte
         train(config(cut, resume=True, **{**settings, "model_lr": 1e-3}))
 
 
-def test_cli_describes_the_published_agent_and_refuses_bad_input(tmp_path: Path) -> None:
-    def flatwm(*args: str) -> subprocess.CompletedProcess:
-        return subprocess.run([sys.executable, "-m", "flatwm", *args], capture_output=True, text=True, timeout=600)
+def test_cli_describes_the_published_agent_and_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    # in this process: `python -m flatwm` itself is run as a subprocess by test_cli_and_example.py
+    from flatwm import cli
 
-    out = flatwm("describe", "agent=twister", "task=atari/Pong")
-    assert out.returncode == 0, out.stderr
-    counts = json.loads(out.stdout)["parameters"]
+    assert cli.main(["describe", "agent=twister", "task=atari/Pong"]) == 0
+    counts = json.loads(capsys.readouterr().out)["parameters"]
     assert counts["world_model"] == 41_299_075 and counts["actor"] == 1_053_702 and counts["critic"] == 1_181_439
-    bad = flatwm("train", "agent=twister", "task=dmc/cartpole-swingup", "preset=tiny", f"run_dir={tmp_path / 'x'}")
-    assert bad.returncode != 0 and "atari/<Game>" in bad.stderr
-    bad = flatwm("train", "agent=twister", "preset=small")
-    assert bad.returncode != 0 and "preset must be one of" in bad.stderr
+    bad = cli.main(["train", "agent=twister", "task=dmc/cartpole-swingup", "preset=tiny", f"run_dir={tmp_path / 'x'}"])
+    assert bad != 0 and "atari/<Game>" in capsys.readouterr().err
+    bad = cli.main(["train", "agent=twister", "preset=small"])
+    assert bad != 0 and "preset must be one of" in capsys.readouterr().err
 
 
-def test_diagnose_a_twister_run(tmp_path: Path) -> None:
+def test_diagnose_a_twister_run(tmp_path: Path, sam_off_run: Path) -> None:
+    import shutil
+
     from flatwm.diagnostics.run import OUTPUT, diagnose_run
 
-    run_dir = train(config(tmp_path / "run", steps=60, eval_freq=60))
+    run_dir = tmp_path / "run"  # a copy: the shared run stays as the other tests read it
+    shutil.copytree(sam_off_run, run_dir)
     result = diagnose_run(run_dir, k=2, max_iter=15)
     assert (run_dir / OUTPUT).exists()
     split = result["splits"]["train"]
     top = split["hessian_top_eigenvalues"]
     # consecutive windows of seq_len 16 from the replay's steps, 4 to a batch: 5 windows, 2 batches
-    windows = (60 + PREFILL_STEPS + 1) // 16
+    windows = (48 + PREFILL_STEPS + 1) // 16
     assert (
         len(top) == 2
         and top[0] >= top[1]
         and len(split["per_batch_lambda_max"]) == split["batches"] == -(-windows // 4)
     )
     # the entries in the replay (the prefill's steps, the trained steps, the reset), the mean KL on them
-    assert split["steps"] == 60 + PREFILL_STEPS + 1 and split["loss"] > 0
+    assert split["steps"] == 48 + PREFILL_STEPS + 1 and split["loss"] > 0
     assert "TD-MPC2 runs, not twister" in result["theorem1_not_computed"]
