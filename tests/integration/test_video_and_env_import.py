@@ -78,7 +78,10 @@ def test_training_with_save_video_writes_one_video_per_evaluation(tmp_path: Path
             **TINY_TDMPC2,
             "task": "dmc/cartpole-swingup",
             "mpc": False,
-            "steps": 600,
+            # seeding outlasts the run: no update, only the loop's evaluations at steps 0 and 500,
+            # which are what this test is about (training itself: test_tdmpc2_training.py)
+            "seed_steps": 1000,
+            "steps": 500,
             "eval_freq": 500,
             "eval_episodes": 1,
             "checkpoint_freq": 0,
