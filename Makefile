@@ -26,7 +26,7 @@ setup: $(STAMP)
 
 # pytest exits 5 when it collected nothing: that is a failure here, not a pass.
 test: setup
-	@$(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS); rc=$$?; \
+	@$(BIN)/python -m pytest -m "not slow" -n 2 --dist loadscope $(PYTEST_ARGS); rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; exit 1; fi; exit $$rc
 
 test-slow: setup
