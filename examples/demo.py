@@ -3,9 +3,11 @@
 A real run of the published algorithm at model size 1 with the paper's DMC radius
 (sam.rho=2.5e-5). One thing differs from the official schedule, and it is labelled: the *demo
 preset* seeds with 1000 random steps instead of max(1000, 5 x 500) = 2500, so that the return
-rises within about a quarter of an hour on 2 CPU cores. Then the evaluation table is printed.
+rises within 1500 steps: 1000 random ones, the 1000 pretraining updates, 500 planned ones. It
+evaluates before learning and at the end, then prints the evaluation table. Threads follow the
+cores other processes leave free (threads=-1), so a busy machine slows it less.
 
-    python examples/demo.py [--steps 2500] [--run-dir runs/demo-...] [key=value ...]
+    python examples/demo.py [--steps 1500] [--run-dir runs/demo-...] [key=value ...]
 """
 
 from __future__ import annotations
@@ -24,16 +26,16 @@ DEMO_PRESET = {
     "model_size": 1,
     "sam.rho": 2.5e-5,
     "seed_steps": 1000,  # the demo preset's one change: official seeding would be 2500 steps
-    "eval_freq": 2500,  # evaluate before learning and at the end
+    "eval_freq": 1500,  # evaluate before learning and at the end
     "eval_episodes": 1,
     "checkpoint_freq": 0,
-    "threads": 2,
+    "threads": -1,
 }
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=2500, help="environment steps")
+    parser.add_argument("--steps", type=int, default=1500, help="environment steps")
     parser.add_argument("--run-dir", type=Path, default=None, help="default: runs/demo-<date>-<time>")
     parser.add_argument("overrides", nargs="*", help="more key=value settings, as for flatwm train")
     args = parser.parse_args()
