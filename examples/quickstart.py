@@ -5,7 +5,7 @@ controlled system from logged transitions. It is trained twice from the same ini
 plain Adam, and Adam with SAM applied to the consistency (dynamics) loss only. Then the top
 Hessian eigenvalues and the first-order sharpness of the held-out dynamics loss are compared.
 
-    python examples/quickstart.py [--steps 400] [--rho 0.05]
+    python examples/quickstart.py [--steps 400] [--rho 0.05] [--threads 2]
 """
 
 from __future__ import annotations
@@ -113,9 +113,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=400, help="gradient steps per model")
     parser.add_argument("--rho", type=float, default=0.05, help="SAM radius on the dynamics parameters")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads")
     args = parser.parse_args()
     torch.manual_seed(0)
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     data, held_out = simulate(64, 100, seed=0), simulate(16, 100, seed=1)
     test_batch = windows(held_out, 1024, torch.Generator().manual_seed(1))
     initial = WorldModel()
