@@ -3,6 +3,7 @@ third-party Gymnasium environments."""
 
 from __future__ import annotations
 
+import csv
 import sys
 import uuid
 from pathlib import Path
@@ -15,14 +16,11 @@ cv2 = pytest.importorskip("cv2")
 
 from tiny import TINY_TDMPC2  # noqa: E402
 
-from flatwm.agents import agent_module  # noqa: E402
 from flatwm.agents.tdmpc2 import TDMPC2Config  # noqa: E402
 from flatwm.cli import main  # noqa: E402
 from flatwm.config import build, parse_overrides  # noqa: E402
 from flatwm.envs import make  # noqa: E402
-from flatwm.train.loop import evaluate  # noqa: E402
 from flatwm.train.run import train  # noqa: E402
-from flatwm.train.seeding import set_seed  # noqa: E402
 
 
 def read_video(path: Path) -> tuple[list[np.ndarray], float]:
@@ -37,23 +35,41 @@ def read_video(path: Path) -> tuple[list[np.ndarray], float]:
     return frames, fps
 
 
-def test_an_evaluation_video_holds_the_first_episode_frame_by_frame(tmp_path: Path) -> None:
-    cfg = build(TDMPC2Config, {**TINY_TDMPC2, "task": "dmc/cartpole-swingup", "mpc": False})
+def test_training_with_save_video_writes_the_first_episode_of_each_evaluation_frame_by_frame(tmp_path: Path) -> None:
+    # one evaluation (step 0; the run ends at step 1, before the next episode boundary) of two
+    # episodes: each video is ~500 software-rendered frames, the bulk of this test's time.
+    # Training itself: test_tdmpc2_training.py
+    cfg = build(
+        TDMPC2Config,
+        {
+            **TINY_TDMPC2,
+            "task": "dmc/cartpole-swingup",
+            "mpc": False,
+            "seed_steps": 500,  # seeding outlasts the run: no update
+            "steps": 1,
+            "eval_freq": 500,
+            "eval_episodes": 2,
+            "checkpoint_freq": 0,
+            "threads": 1,
+            "save_video": True,
+            "run_dir": str(tmp_path / "run"),
+        },
+    )
+    run_dir = train(cfg)
+    with (run_dir / "eval.csv").open() as f:
+        evals = list(csv.DictReader(f))
+    videos = sorted(p.name for p in (run_dir / "videos").iterdir())
+    assert videos == [f"step_{r['step']}.mp4" for r in evals] == ["step_0.mp4"]  # one per evaluation
+    frames, fps = read_video(run_dir / "videos" / "step_0.mp4")
     env = make(cfg.task, cfg.seed)
-    set_seed(
-        cfg.seed
-    )  # the agent's initial weights, so the policy (and how far the cart moves) is the same in any test order
-    agent = agent_module("tdmpc2").make_agent(cfg, env, __import__("torch").device("cpu"))
-    video = tmp_path / "videos" / "eval.mp4"
-    summary, _ = evaluate(agent, env, 2, agent.discount, video)
-    frames, fps = read_video(video)
-    assert len(frames) == env.max_episode_steps + 1  # the reset frame, then one per decision
+    # only the first of the two episodes: the reset frame, then one per decision
+    assert len(frames) == env.max_episode_steps + 1 == float(evals[0]["episode_length"]) + 1
     assert frames[0].shape == (240, 320, 3) and fps == pytest.approx(50.0)  # 2 x 0.01 s per decision
     env.reset()
-    first = env.render().astype(float)  # the seeded reset repeats, so the first frame is known
+    first = env.render().astype(float)  # the run's environment, made with the same seed, reset first
     assert np.abs(frames[0].astype(float) - first).mean() < 8.0  # equal up to MPEG-4 compression
     assert np.abs(frames[-1].astype(float) - frames[0]).mean() > 0.5  # the cart moved
-    assert not list(video.parent.glob("*.partial.mp4"))
+    assert not list((run_dir / "videos").glob("*.partial.mp4"))
     env.close()
 
 
@@ -69,32 +85,6 @@ def test_atari_and_humanoidbench_frames() -> None:
     humanoid.reset()
     assert humanoid.render().shape == (240, 320, 3) and humanoid.render_fps == pytest.approx(50.0)
     humanoid.close()
-
-
-def test_training_with_save_video_writes_one_video_per_evaluation(tmp_path: Path) -> None:
-    cfg = build(
-        TDMPC2Config,
-        {
-            **TINY_TDMPC2,
-            "task": "dmc/cartpole-swingup",
-            "mpc": False,
-            # seeding outlasts the run: no update, only the loop's evaluations at steps 0 and 500,
-            # which are what this test is about (training itself: test_tdmpc2_training.py)
-            "seed_steps": 1000,
-            "steps": 500,
-            "eval_freq": 500,
-            "eval_episodes": 1,
-            "checkpoint_freq": 0,
-            "threads": 1,
-            "save_video": True,
-            "run_dir": str(tmp_path / "run"),
-        },
-    )
-    run_dir = train(cfg)
-    videos = sorted(p.name for p in (run_dir / "videos").iterdir())
-    assert videos == ["step_0.mp4", "step_500.mp4"]
-    frames, _ = read_video(run_dir / "videos" / "step_500.mp4")
-    assert len(frames) == 501
 
 
 def test_save_video_is_refused_before_anything_is_written_where_nothing_renders(tmp_path: Path) -> None:
