@@ -58,8 +58,10 @@ def final_weights(run_dir: Path) -> dict[str, torch.Tensor]:
 @pytest.fixture(scope="module")
 def sam_off_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """One finished dm_control run with SAM off: the smoke test's first variant, and the
-    checkpoint that the CLI test evaluates (neither writes into it)."""
-    return train(config(tmp_path_factory.mktemp("sam_off") / "run", **{"sam.rho": 0.0}))
+    checkpoint that the CLI test evaluates (neither writes into it). It acts with the policy
+    (mpc=false): planning would be a third of its time, and the MPPI planner is in the training
+    loop of every Gymnasium run below (and of tests/integration/test_humanoidbench.py)."""
+    return train(config(tmp_path_factory.mktemp("sam_off") / "run", **{"sam.rho": 0.0, "mpc": False}))
 
 
 # SAM off (on dm_control) and on (the paper's target; on the short Gymnasium task, which also
@@ -117,20 +119,29 @@ def test_smoke_training_writes_every_file(tmp_path: Path, variant: dict, request
     assert state["loop"]["complete"] and state["loop"]["step"] == cfg["steps"] + 1
 
 
-def test_same_seed_same_run(tmp_path: Path) -> None:
-    a = train(short(tmp_path / "a"))
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One finished run of the short Gymnasium task: the determinism test's first run and the
+    resume test's uninterrupted one (neither writes into it)."""
+    return train(short(tmp_path_factory.mktemp("short") / "run"))
+
+
+def test_same_seed_same_run(tmp_path: Path, short_run: Path) -> None:
+    a = short_run
     b = train(short(tmp_path / "b"))
     assert rows(a / "eval.csv") == rows(b / "eval.csv") and rows(a / "train.csv") == rows(b / "train.csv")
     wa, wb = final_weights(a), final_weights(b)
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
-    c = train(short(tmp_path / "c", seed=2))
-    assert rows(c / "eval.csv") != rows(a / "eval.csv")
+    c = train(short(tmp_path / "c", seed=2, steps=1))  # another seed: the first evaluation already differs
+    assert rows(c / "eval.csv")[0] != rows(a / "eval.csv")[0]
 
 
-def test_killed_run_resumes_to_the_same_result(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_killed_run_resumes_to_the_same_result(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, short_run: Path
+) -> None:
     # checkpoints at steps 100 and 150 (the end); the burst of 50 updates comes at step 50, so
     # the run is cut with a trained agent and optimiser to restore, not only the replay
-    whole = train(short(tmp_path / "whole"))
+    whole = short_run
 
     calls = {"n": 0}
     original = TDMPC2Agent.update
