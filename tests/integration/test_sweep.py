@@ -22,9 +22,8 @@ from flatwm.experiments.local import execute, progress_table, run_local, run_sta
 from flatwm.experiments.spec import Run  # noqa: E402
 from flatwm.train import checkpoint  # noqa: E402
 
-# 50 random steps, a burst of 50 updates, then 100 steps each with an update; a checkpoint at step 100;
-# acting with the policy, not MPPI (a third of a run's time; the planner's runs: test_tdmpc2_training.py)
-TINY = {**TINY_SHORT, "eval_freq": 100, "eval_episodes": 1, "checkpoint_freq": 100, "mpc": False}
+# 50 random steps, a burst of 50 updates, then 100 steps each with an update; a checkpoint at step 100
+TINY = {**TINY_SHORT, "eval_freq": 100, "eval_episodes": 1, "checkpoint_freq": 100}
 INTEGRATION = Path(__file__).resolve().parent  # where tiny.py is, for Ray's workers
 SPEC = {
     "name": "tiny",
