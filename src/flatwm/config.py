@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import json
 import math
 import typing
@@ -69,6 +70,13 @@ def flat_keys(cls: type, prefix: str = "") -> list[str]:
     return keys
 
 
+@functools.cache
+def _schema(cls: type) -> Any:
+    """``cls``'s OmegaConf schema, made once per class (a sweep builds hundreds of configs); read
+    only: merging copies it, and a build without overrides only converts it to an object."""
+    return OmegaConf.structured(cls)
+
+
 def build(cls: type[T], overrides: Mapping[str, Any], base: Mapping[str, Any] | None = None) -> T:
     """An instance of the dataclass ``cls``: defaults, then ``base`` (e.g. a preset), then ``overrides``."""
     valid = flat_keys(cls)
@@ -77,7 +85,7 @@ def build(cls: type[T], overrides: Mapping[str, Any], base: Mapping[str, Any] | 
             near = difflib.get_close_matches(key, valid, n=3, cutoff=0.5)
             hint = f"; did you mean {', '.join(near)}?" if near else f"; valid keys: {', '.join(valid)}"
             raise ConfigError(f"unknown config key {key!r} for {cls.__name__}{hint}")
-    schema = OmegaConf.structured(cls)
+    schema = _schema(cls)
     try:
         for layer in (base or {}), overrides:
             if layer:
