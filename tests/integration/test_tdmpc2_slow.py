@@ -18,8 +18,8 @@ pytestmark = pytest.mark.slow
 
 
 def test_tdmpc2_with_sam_learns_cartpole_swingup(tmp_path: Path) -> None:
-    """The demo's run (model size 1, sam.rho=2.5e-5, 1000 seed steps, 2500 steps, ~15-20 min on
-    2 cores). Measured once (seed 1, one eval episode): 48.6 before learning, 164.6 at step 1500,
+    """The demo's run as it was before it was cut to 1500 steps (model size 1, sam.rho=2.5e-5,
+    1000 seed steps, 2500 steps, ~15-20 min on 2 cores). Measured once (seed 1, one eval episode): 48.6 before learning, 164.6 at step 1500,
     190.3 at step 2500. The thresholds: below 150 before learning, above 150 and at least twice
     the untrained return at the end."""
     cfg = build(
