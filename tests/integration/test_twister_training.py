@@ -69,7 +69,9 @@ def rows(path: Path) -> list[dict[str, str]]:
 def test_tiny_twister_trains_on_pong_with_sam_off_and_on(
     tmp_path: Path, rho: float, request: pytest.FixtureRequest
 ) -> None:
-    run_dir = request.getfixturevalue("sam_off_run") if rho == 0 else train(config(tmp_path / "run", **{"sam.rho": rho}))
+    run_dir = (
+        request.getfixturevalue("sam_off_run") if rho == 0 else train(config(tmp_path / "run", **{"sam.rho": rho}))
+    )
     for name in ("config.json", "meta.json", "eval.csv", "train.csv", "value_error.csv", checkpoint.CHECKPOINT):
         assert (run_dir / name).exists(), name
     meta = json.loads((run_dir / "meta.json").read_text())

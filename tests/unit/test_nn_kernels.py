@@ -1,12 +1,14 @@
-"""The CPU formulations of Mish and SimNorm against ATen's definitions, evaluated in float64."""
+"""The CPU formulations of Mish, SimNorm and dropout against ATen's definitions (float64 where exact)."""
 
 from __future__ import annotations
+
+import math
 
 import pytest
 import torch
 import torch.nn.functional as F
 
-from flatwm.nn import Mish, SimNorm, mish, simnorm
+from flatwm.nn import Dropout, Mish, SimNorm, dropout, mish, simnorm
 
 # the extremes: where exp underflows, the zero of Mish's derivative, the clamp at 20, fp32 exp overflow
 EDGES = [-1e4, -100.0, -50.0, -20.0, -5.0, -1.1924, -1e-3, 0.0, 1e-3, 5.0, 19.99, 20.0, 20.01, 44.0, 88.0, 89.0, 1e4]
@@ -83,3 +85,52 @@ def test_simnorm_keeps_a_non_contiguous_input() -> None:
     xt = torch.randn(16, 32).t()  # non-contiguous (32, 16)
     for t in (x, xt):
         torch.testing.assert_close(simnorm(t, 8), F.softmax(t.reshape(*t.shape[:-1], -1, 8), -1).reshape(t.shape))
+
+
+@pytest.mark.parametrize("p", [0.01, 0.1, 0.5])
+def test_dropout_zeroes_independently_at_rate_p(p: float) -> None:
+    """Against the Bernoulli(p) law, on a million elements: the zeroed fraction, the fraction of
+    adjacent pairs both zeroed (p^2 if independent), the survivors' scale; each within 6 standard
+    errors (seeded, so the test is deterministic)."""
+    torch.manual_seed(0)
+    n = 1_000_000
+    x = torch.ones(n)
+    zeroed = dropout(x, p) == 0
+    rate = zeroed.double().mean().item()
+    assert abs(rate - p) < 6 * math.sqrt(p * (1 - p) / n), rate
+    pairs = (zeroed[1:] & zeroed[:-1]).double().mean().item()
+    assert abs(pairs - p * p) < 6 * math.sqrt(p * p * (1 - p * p) / n) + 1e-12, pairs
+    runs = zeroed.view(1000, 1000).double().mean(1)  # no drift along the tensor
+    assert abs(runs[:500].mean().item() - runs[500:].mean().item()) < 6 * math.sqrt(2 * p * (1 - p) / (n / 2))
+    kept = dropout(x, p)[~dropout(x, 0.0).eq(0)]
+    assert torch.all((kept == 0) | (kept == torch.tensor(1 / (1 - p)))), "survivors are scaled by 1 / (1 - p)"
+
+
+def test_dropout_gradient_is_its_mask_and_second_order_flows() -> None:
+    """The gradient is the mask times 1/(1-p), exactly as F.dropout's with that mask; Hessian-vector
+    products (SAM with the Q-heads, lambda_max) differentiate through it again."""
+    torch.manual_seed(1)
+    x = torch.randn(64, 96, dtype=torch.float64, requires_grad=True)
+    y = dropout(x, 0.2)
+    mask = (y != 0).double()
+    torch.testing.assert_close(y, x.detach() * (1 / 0.8) * mask, rtol=0, atol=0)
+    (g,) = torch.autograd.grad((y * y).sum(), x, create_graph=True)
+    torch.testing.assert_close(g, 2 * x.detach() * mask / 0.64, rtol=1e-15, atol=0)
+    (h,) = torch.autograd.grad(g.sum(), x)
+    torch.testing.assert_close(h, 2 * mask / 0.64, rtol=1e-15, atol=0)
+
+
+def test_dropout_edges_modes_and_replay() -> None:
+    x = torch.randn(3, 5, 7)
+    assert dropout(x, 0.0) is x and dropout(x, 0.3, training=False) is x
+    assert torch.equal(dropout(x, 1.0), torch.zeros_like(x))
+    strided = x.transpose(0, 2)  # not contiguous: ATen's dropout, same law
+    assert dropout(strided, 0.5).shape == strided.shape
+    module = Dropout(0.3)
+    assert module.eval()(x) is x and "p=0.3" in repr(module)
+    state = torch.get_rng_state()
+    first = module.train()(x)
+    torch.set_rng_state(state)  # the masks are drawn from the default generator: replaying it replays them
+    assert torch.equal(module(x), first)
+    with pytest.raises(ValueError, match="1.5"):
+        Dropout(1.5)

@@ -32,7 +32,7 @@ from flatwm.config import (
     option,
     within,
 )
-from flatwm.optim import SAMConfig, sam_loss
+from flatwm.optim import SAMConfig, adam, sam_loss
 from flatwm.planners.mppi import MPPIConfig, plan, two_heads
 from flatwm.rng import replayed, rng_snapshot
 from flatwm.world_models.tdmpc2 import MODEL_SIZES, TDMPC2WorldModel, WorldModelDims
@@ -268,8 +268,8 @@ class TDMPC2Agent:
             {"params": list(m.termination_head.parameters()) if m.termination_head is not None else []},
             {"params": list(m.Qs.parameters())},
         ]
-        self.optim = torch.optim.Adam(groups, lr=cfg.lr)
-        self.pi_optim = torch.optim.Adam(m.pi_head.parameters(), lr=cfg.lr, eps=1e-5)
+        self.optim = adam(groups, lr=cfg.lr)
+        self.pi_optim = adam(m.pi_head.parameters(), lr=cfg.lr, eps=1e-5)
         self.scale = RunningScale(cfg.tau, device)
         self.discount = discount_for(episode_length, cfg)
         self.mppi = MPPIConfig(

@@ -34,7 +34,7 @@ from torch.func import functional_call
 from flatwm.config import ConfigError, RunConfig, above, at_least, check_ranges, choose, option, within
 from flatwm.nn.transformer import KVCache
 from flatwm.nn.twohot import TwoHot
-from flatwm.optim import SAMConfig, sam_loss
+from flatwm.optim import SAMConfig, adam, sam_loss
 from flatwm.rng import replayed, rng_snapshot
 from flatwm.world_models.twister import (
     COMPONENTS,
@@ -261,9 +261,9 @@ class TwisterAgent:
         self.critic = Head(d.feat_dim, d.hidden, d.mlp_layers, d.bins, zero=True).to(device)
         self.slow_critic = copy.deepcopy(self.critic).requires_grad_(False)
         self.twohot = TwoHot(d.bins, -20.0, 20.0)
-        self.model_optim = torch.optim.Adam(self.model.parameters(), lr=cfg.model_lr, eps=cfg.model_eps)
-        self.actor_optim = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, eps=cfg.actor_eps)
-        self.critic_optim = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, eps=cfg.critic_eps)
+        self.model_optim = adam(self.model.parameters(), lr=cfg.model_lr, eps=cfg.model_eps)
+        self.actor_optim = adam(self.actor.parameters(), lr=cfg.actor_lr, eps=cfg.actor_eps)
+        self.critic_optim = adam(self.critic.parameters(), lr=cfg.critic_lr, eps=cfg.critic_eps)
         self.returns_scale = PercentileScale(cfg.return_norm_decay, cfg.return_norm_limit, device)
         self.scales = cfg.scales()
         self.updates = 0

@@ -10,6 +10,7 @@ devices keep the fused ATen kernels.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -97,6 +98,79 @@ class SimNorm(nn.Module):
         return f"dim={self.dim}"
 
 
+def _dropped(n: int, p: float) -> Tensor:
+    """Indices in [0, n) each drawn independently with probability ``p``, by geometric gaps.
+
+    The gap from one dropped element to the next is Geometric(p), so about n p draws replace the
+    n uniform draws of a Bernoulli mask (torch's CPU generator makes one number at a time).
+    """
+    chunks, start = [], 0
+    while start < n:
+        expected = n * p
+        draws = int(expected + 6 * math.sqrt(expected) + 16)  # almost always one round
+        pos = torch.empty(draws, dtype=torch.float64).geometric_(p).cumsum_(0).add_(start - 1)
+        start = int(pos[-1]) + 1
+        chunks.append(pos)
+    pos = torch.cat(chunks) if len(chunks) > 1 else chunks[0]
+    return pos[pos < n].long()
+
+
+def dropout(x: Tensor, p: float, training: bool = True) -> Tensor:
+    """Dropout: in training, each element zeroed independently with probability ``p``, the rest
+    scaled by 1 / (1 - p) -- the distribution of ``F.dropout``, with its own draws.
+
+    On the CPU the zeroed positions come from :func:`_dropped`: at TD-MPC2's p = 0.01 it took
+    0.9 ms on a (4, 256, 384) tensor where ``F.dropout`` took 13 ms (its Bernoulli mask is one
+    generator call per element). The official TD-MPC2's draws cannot be matched anyway (its
+    Q-heads are one vmapped ensemble), so the stream is flatwm's own; other devices keep ATen's.
+    """
+    if not training or p == 0.0:
+        return x
+    if p == 1.0:
+        return x * 0.0
+    if x.device.type != "cpu" or not x.is_contiguous():
+        return F.dropout(x, p, True)
+    return _Dropped.apply(x, _dropped(x.numel(), p), 1.0 / (1.0 - p))
+
+
+class _Dropped(torch.autograd.Function):
+    """x * scale with the elements at flat indices ``idx`` zeroed: one pass each way.
+
+    The map is linear and its own adjoint, so the backward applies it again (through ``apply``,
+    so that it is differentiable once more). Zeroing in place under autograd instead would copy
+    the whole gradient in the backward.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, x: Tensor, idx: Tensor, scale: float) -> Tensor:
+        ctx.save_for_backward(idx)
+        ctx.scale = scale
+        y = x * scale
+        y.view(-1).index_fill_(0, idx, 0.0)
+        return y
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor, None, None]:
+        (idx,) = ctx.saved_tensors
+        return _Dropped.apply(grad.contiguous(), idx, ctx.scale), None, None
+
+
+class Dropout(nn.Module):
+    """``nn.Dropout`` computed by :func:`dropout` (no parameters: checkpoints are unchanged)."""
+
+    def __init__(self, p: float) -> None:
+        super().__init__()
+        if not 0.0 <= p <= 1.0:
+            raise ValueError(f"dropout probability must be in [0, 1], got {p}")
+        self.p = p
+
+    def forward(self, x: Tensor) -> Tensor:
+        return dropout(x, self.p, self.training)
+
+    def extra_repr(self) -> str:
+        return f"p={self.p}"
+
+
 class NormedLinear(nn.Linear):
     """Linear layer followed by optional dropout, LayerNorm and an activation (Mish by default)."""
 
@@ -104,7 +178,7 @@ class NormedLinear(nn.Linear):
         super().__init__(in_features, out_features)
         self.ln = nn.LayerNorm(out_features)
         self.act = act if act is not None else Mish()
-        self.dropout = nn.Dropout(dropout) if dropout else None
+        self.dropout = Dropout(dropout) if dropout else None
 
     def forward(self, x: Tensor) -> Tensor:
         x = super().forward(x)

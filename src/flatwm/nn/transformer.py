@@ -17,6 +17,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from flatwm.nn.layers import Dropout
+
 
 def sinusoid(distances: Tensor, dim: int) -> Tensor:
     """Sinusoidal encodings of (non-negative) distances: sin on even features, cos on odd ones."""
@@ -82,7 +84,7 @@ class RelativeSelfAttention(nn.Module):
         self.pos = nn.Linear(dim, dim)
         self.u = nn.Parameter(torch.zeros(dim))  # content bias
         self.v = nn.Parameter(torch.zeros(dim))  # position bias
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
 
     def _split(self, x: Tensor) -> Tensor:
         b, t, _ = x.shape
@@ -122,9 +124,9 @@ class PostNormBlock(nn.Module):
     def __init__(self, dim: int, heads: int, ffn: int, dropout: float) -> None:
         super().__init__()
         self.attention = RelativeSelfAttention(dim, heads, dropout)
-        self.attention_drop = nn.Dropout(dropout)
+        self.attention_drop = Dropout(dropout)
         self.attention_norm = nn.LayerNorm(dim, eps=1e-6)
-        self.ffn = nn.Sequential(nn.Linear(dim, ffn), nn.ReLU(), nn.Linear(ffn, dim), nn.Dropout(dropout))
+        self.ffn = nn.Sequential(nn.Linear(dim, ffn), nn.ReLU(), nn.Linear(ffn, dim), Dropout(dropout))
         self.ffn_norm = nn.LayerNorm(dim, eps=1e-6)
 
     def forward(
