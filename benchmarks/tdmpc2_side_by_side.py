@@ -150,6 +150,17 @@ class Worker:
         self.proc.wait()
 
 
+def _revision(path: str) -> str:
+    """The git commit of the checkout holding ``path`` (with "+changes" when its tree differs)."""
+
+    def git(*argv: str) -> str:
+        done = subprocess.run(["git", "-C", path, *argv], capture_output=True, text=True)
+        return done.stdout.strip() if done.returncode == 0 else ""
+
+    commit = git("rev-parse", "--short", "HEAD")
+    return commit + ("+changes" if commit and git("status", "--porcelain", "--untracked-files=no") else "") or "unknown"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--official-python", required=True, help="the python of the official code's venv")
@@ -188,7 +199,16 @@ def main() -> None:
         row["speedup"] = ratios
         print(key, json.dumps(row), flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"repeats": args.repeats, "load_after": os.getloadavg(), "old_src": args.old_src}
+    meta = {
+        "repeats": args.repeats,
+        "load_after": os.getloadavg(),
+        "revisions": {
+            name: _revision(path)
+            for name, path in (("flatwm", here), ("flatwm_before", args.old_src), ("official", str(args.official_src)))
+            if path
+        },
+        "old_src": args.old_src,
+    }
     args.out.write_text(json.dumps({"meta": meta, "medians_s": results}, indent=2) + "\n")
 
 
