@@ -398,9 +398,7 @@ def cmd_collect(overrides: Sequence[str]) -> int:
     from flatwm.envs import make
 
     cfg = build(CollectConfig, parse_overrides(overrides))
-    path = cfg.path()
-    if path.exists():
-        raise ValueError(f"{path} already holds a dataset; remove it or choose another dataset=NAME")
+    path = cfg.path()  # collect() refuses an existing dataset before any episode is played
     env = make(cfg.task, cfg.seed, cfg.env_import)  # refuse an unknown task before anything runs
     total = cfg.episodes * env.max_episode_steps
     env.close()

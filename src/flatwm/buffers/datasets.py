@@ -133,7 +133,7 @@ def collect(
     if behaviour != "random" and not source:
         raise ValueError(f"behaviour={behaviour} needs source=<a TD-MPC2 checkpoint or run directory>")
     if path.exists():
-        raise FileExistsError(f"{path} already holds a dataset; remove it or choose another name")
+        raise FileExistsError(f"{path} already holds a dataset; remove it or choose another dataset=NAME")
     agent = None
     if behaviour == "replay":
         _, state = _agent_from(Path(source), task)
