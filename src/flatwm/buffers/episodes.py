@@ -14,6 +14,7 @@ window long. Episodes shorter than a window take capacity but are never drawn.
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -21,6 +22,19 @@ import torch
 from torch import Tensor
 
 KEYS = ("obs", "action", "reward", "terminated")
+
+
+def stack_windows(windows: Sequence[tuple[dict[str, Tensor], int]], span: int) -> dict[str, Tensor]:
+    """Windows of ``span`` entries, each (episode, start), as the time-major batch an update takes:
+    ``obs`` (span, B, O); ``action`` (span - 1, B, A), ``reward`` and ``terminated`` (span - 1, B, 1),
+    an entry's action and reward being those that led to it (the first entry's are dropped)."""
+    out = {k: torch.stack([ep[k][s : s + span] for ep, s in windows], 1) for k in KEYS}
+    return {
+        "obs": out["obs"],
+        "action": out["action"][1:],
+        "reward": out["reward"][1:].unsqueeze(-1),
+        "terminated": out["terminated"][1:].unsqueeze(-1),
+    }
 
 
 class EpisodeBuffer:
@@ -80,13 +94,7 @@ class EpisodeBuffer:
             )
         which = drawable[generator.integers(0, drawable.size, size=self.batch_size)]
         starts = generator.integers(0, lengths[which] - span + 1)
-        out = {k: torch.stack([self._episodes[e][k][s : s + span] for e, s in zip(which, starts)], 1) for k in KEYS}
-        return {
-            "obs": out["obs"],
-            "action": out["action"][1:],
-            "reward": out["reward"][1:].unsqueeze(-1),
-            "terminated": out["terminated"][1:].unsqueeze(-1),
-        }
+        return stack_windows([(self._episodes[e], s) for e, s in zip(which, starts)], span)
 
     def state_dict(self) -> dict[str, Any]:
         return {

@@ -51,6 +51,15 @@ class Windows:
         s = slice(i, i + size)
         return Windows(self.obs[:, s], self.action[:, s], self.reward[:, s], self.terminated[:, s])
 
+    def batch(self) -> dict[str, Tensor]:
+        """The windows as the time-major batch an update takes (reward and terminated (K, N, 1))."""
+        return {
+            "obs": self.obs,
+            "action": self.action,
+            "reward": self.reward.unsqueeze(-1),
+            "terminated": self.terminated.unsqueeze(-1),
+        }
+
 
 def evenly(total: int, count: int) -> list[int]:
     """``min(count, total)`` indices spread evenly over ``range(total)``, in order."""

@@ -29,6 +29,7 @@ import torch
 from torch import Tensor
 
 from flatwm.buffers import datasets
+from flatwm.buffers.episodes import stack_windows
 from flatwm.train.loop import seed_steps
 
 COMMON_BEHAVIOUR = datasets.RANDOM
@@ -46,24 +47,11 @@ class Split:
 def episode_batches(episode: dict[str, Tensor], horizon: int, batch_size: int) -> list[dict[str, Tensor]]:
     """Every window of ``horizon + 1`` entries of one episode, in order, as time-major batches of
     at most ``batch_size`` windows (the layout ``EpisodeBuffer.sample`` returns)."""
-    span = horizon + 1
     starts = list(range(episode["obs"].shape[0] - horizon))
-    out = []
-    for i in range(0, len(starts), batch_size):
-        chunk = starts[i : i + batch_size]
-        win = {
-            k: torch.stack([episode[k][s : s + span] for s in chunk], 1)
-            for k in ("obs", "action", "reward", "terminated")
-        }
-        out.append(
-            {
-                "obs": win["obs"],
-                "action": win["action"][1:],
-                "reward": win["reward"][1:].unsqueeze(-1),
-                "terminated": win["terminated"][1:].unsqueeze(-1),
-            }
-        )
-    return out
+    return [
+        stack_windows([(episode, s) for s in starts[i : i + batch_size]], horizon + 1)
+        for i in range(0, len(starts), batch_size)
+    ]
 
 
 def _updates_between(start: int, stop: int, seeding: int) -> int:

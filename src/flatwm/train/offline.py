@@ -276,13 +276,7 @@ def _consistency_loss(agent: Any, w: Windows) -> tuple[Any, dict[str, torch.Tens
     parts = []
     for i in range(0, w.count, 512):
         c = w.chunk(i, 512)
-        batch = {
-            "obs": c.obs,
-            "action": c.action,
-            "reward": c.reward.unsqueeze(-1),
-            "terminated": c.terminated.unsqueeze(-1),
-        }
-        fn, params, _ = agent.dynamics_loss(batch)
+        fn, params, _ = agent.dynamics_loss(c.batch())
         parts.append((fn, c.count / w.count))
 
     def loss() -> torch.Tensor:
