@@ -102,8 +102,8 @@ def test_dropout_zeroes_independently_at_rate_p(p: float) -> None:
     assert abs(pairs - p * p) < 6 * math.sqrt(p * p * (1 - p * p) / n) + 1e-12, pairs
     runs = zeroed.view(1000, 1000).double().mean(1)  # no drift along the tensor
     assert abs(runs[:500].mean().item() - runs[500:].mean().item()) < 6 * math.sqrt(2 * p * (1 - p) / (n / 2))
-    kept = dropout(x, p)[~dropout(x, 0.0).eq(0)]
-    assert torch.all((kept == 0) | (kept == torch.tensor(1 / (1 - p)))), "survivors are scaled by 1 / (1 - p)"
+    out = dropout(x, p)
+    assert torch.all((out == 0) | (out == torch.tensor(1 / (1 - p)))), "survivors are scaled by 1 / (1 - p)"
 
 
 def test_dropout_gradient_is_its_mask_and_second_order_flows() -> None:

@@ -104,10 +104,10 @@ def _dropped(n: int, p: float) -> Tensor:
     The gap from one dropped element to the next is Geometric(p), so about n p draws replace the
     n uniform draws of a Bernoulli mask (torch's CPU generator makes one number at a time).
     """
+    expected = n * p
+    draws = int(expected + 6 * math.sqrt(expected) + 16)  # almost always one round
     chunks, start = [], 0
     while start < n:
-        expected = n * p
-        draws = int(expected + 6 * math.sqrt(expected) + 16)  # almost always one round
         pos = torch.empty(draws, dtype=torch.float64).geometric_(p).cumsum_(0).add_(start - 1)
         start = int(pos[-1]) + 1
         chunks.append(pos)
