@@ -32,6 +32,7 @@ import flatwm
 from flatwm.agents.tdmpc2 import TDMPC2Agent, TDMPC2Config
 from flatwm.buffers import EpisodeBuffer
 from flatwm.config import build
+from flatwm.nn import cpu_kernels
 from flatwm.train.allocator import keep_freed_memory
 
 SHAPES = {"dmc/dog-run": (223, 38), "dmc/cartpole-swingup": (5, 1)}
@@ -85,6 +86,7 @@ def _machine(dev: torch.device) -> dict[str, Any]:
         "machine": platform.machine(),
         "device": str(dev),
         "threads": torch.get_num_threads(),
+        "fused_cpu_kernel": dev.type == "cpu" and cpu_kernels.library() is not None,
     }
 
 
@@ -122,7 +124,7 @@ ELEMENTWISE_OPS = frozenset(
         "_log_softmax_backward_data bernoulli_ native_dropout native_dropout_backward fill_ zero_ "
         "le gt lt ge eq ne logical_and floor frac mse_loss mse_loss_backward binary_cross_entropy_with_logits"
     ).split()
-)
+) | {cpu_kernels.FORWARD_EVENT, cpu_kernels.BACKWARD_EVENT}
 
 
 def matmul_peak_gflops(device: torch.device, size: int = 1024, repeats: int = 5) -> float:

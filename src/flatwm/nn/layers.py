@@ -5,7 +5,8 @@ vectorising, and a softmax over groups of 8 vectorises over the group (8 lanes, 
 group): at model size 1 the two took about half of planning and a third of an update, more than the
 matrix products. Both are computed here by exact formulations whose passes vectorise over the whole
 tensor; the values and gradients equal ``F.mish`` / ``F.softmax`` to fp32 rounding, and other
-devices keep the fused ATen kernels.
+devices keep the fused ATen kernels. A NormedLinear's LayerNorm -> Mish goes further on the CPU:
+one compiled pass each way (:mod:`flatwm.nn.cpu_kernels`), where a C compiler is available.
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from flatwm.nn.cpu_kernels import layer_norm_mish
 
 
 def _mish_parts(x: Tensor) -> tuple[Tensor, Tensor]:
@@ -184,6 +187,8 @@ class NormedLinear(nn.Linear):
         x = super().forward(x)
         if self.dropout is not None:
             x = self.dropout(x)
+        if type(self.act) is Mish:  # one fused pass on the CPU (flatwm.nn.cpu_kernels)
+            return layer_norm_mish(x, self.ln.weight, self.ln.bias, self.ln.eps)
         return self.act(self.ln(x))
 
 

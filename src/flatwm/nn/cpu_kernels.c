@@ -1,0 +1,104 @@
+/* flatwm's fused CPU kernel: LayerNorm over the last axis followed by Mish, forward and backward,
+ * one pass over each row (see cpu_kernels.py for why and how it is built and checked).
+ *
+ * Mish(h) = h t with t = tanh(softplus(h)) = n / (n + 2), n = e (e + 2), e = exp(h): one
+ * exponential. e is taken at h clamped to [-87, 20]: above 20, t is 1 in float32; below -87, h t
+ * is below float32's smallest normal. A NaN passes through the clamp (both tests are false).
+ *
+ * No -ffast-math: the row sums are vectorised through explicit simd reductions, and NaN and
+ * infinity keep their IEEE meaning, so a diverging run still shows NaN downstream.
+ */
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+/* exp(x) for x in [-87, 20]: 2^k p(r), k = round(x / ln 2), r = x - k ln 2 (ln 2 split in two
+ * for exact reduction), p a degree-7 polynomial for exp on [-ln2/2, ln2/2]; within 2 ulp.
+ * Written without branches or calls so that the loops around it vectorise. */
+static inline float exp_reduced(float x) {
+    float k = __builtin_rintf(x * 1.44269504088896341f);
+    float r = x - k * 0.693145751953125f;
+    r = r - k * 1.42860676533018704e-06f;
+    float p = 1.9875691500e-4f;
+    p = p * r + 1.3981999507e-3f;
+    p = p * r + 8.3334519073e-3f;
+    p = p * r + 4.1665795894e-2f;
+    p = p * r + 1.6666665459e-1f;
+    p = p * r + 5.0000001201e-1f;
+    p = p * r * r + r + 1.0f;
+    int32_t bits = ((int32_t)k + 127) << 23;
+    float scale;
+    memcpy(&scale, &bits, sizeof scale);
+    return p * scale;
+}
+
+static inline float clamp_exp_arg(float h) { return h > 20.f ? 20.f : (h < -87.f ? -87.f : h); }
+
+static inline float row_mean(const float* x, int64_t n) {
+    float s = 0.f;
+#pragma omp simd reduction(+ : s)
+    for (int64_t j = 0; j < n; ++j) s += x[j];
+    return s / (float)n;
+}
+
+/* y = Mish(LayerNorm(x) w + b) for each of `rows` rows of `cols`. When xhat is not NULL the
+ * normalised rows and 1 / std are stored for the backward. */
+void ln_mish_forward(const float* x, const float* w, const float* b, float* y, float* xhat, float* rstd,
+                     int64_t rows, int64_t cols, float eps) {
+    for (int64_t i = 0; i < rows; ++i) {
+        const float* xr = x + i * cols;
+        float* yr = y + i * cols;
+        float mean = row_mean(xr, cols);
+        float v = 0.f;
+#pragma omp simd reduction(+ : v)
+        for (int64_t j = 0; j < cols; ++j) {
+            float d = xr[j] - mean;
+            v += d * d;
+        }
+        float rs = 1.0f / sqrtf(v / (float)cols + eps);
+        if (xhat) {
+            float* hr = xhat + i * cols;
+            rstd[i] = rs;
+#pragma omp simd
+            for (int64_t j = 0; j < cols; ++j) hr[j] = (xr[j] - mean) * rs;
+        }
+#pragma omp simd
+        for (int64_t j = 0; j < cols; ++j) {
+            float h = (xr[j] - mean) * rs * w[j] + b[j];
+            float e = exp_reduced(clamp_exp_arg(h));
+            float n = e * (e + 2.f);
+            yr[j] = h * (n / (n + 2.f));
+        }
+    }
+}
+
+/* Given dL/dy, dL/dx for each row, and dL/dw, dL/db summed over the rows into gw, gb (which the
+ * caller zeroes). Mish'(h) = t + h sigmoid(h) (1 - t^2); the LayerNorm backward is
+ * rstd (g - mean(g) - xhat mean(g xhat)) with g = dL/dxhat = dL/dh w. `scratch` holds one row. */
+void ln_mish_backward(const float* gy, const float* xhat, const float* rstd, const float* w, const float* b,
+                      float* gx, float* gw, float* gb, float* scratch, int64_t rows, int64_t cols) {
+    for (int64_t i = 0; i < rows; ++i) {
+        const float* gyr = gy + i * cols;
+        const float* hr = xhat + i * cols;
+        float* gxr = gx + i * cols;
+        float sg = 0.f, sgx = 0.f;
+#pragma omp simd reduction(+ : sg, sgx)
+        for (int64_t j = 0; j < cols; ++j) {
+            float h = hr[j] * w[j] + b[j];
+            float e = exp_reduced(clamp_exp_arg(h));
+            float n = e * (e + 2.f);
+            float t = n / (n + 2.f);
+            float sig = e / (e + 1.f);
+            float gh = gyr[j] * (t + h * sig * (1.f - t * t));
+            gw[j] += gh * hr[j];
+            gb[j] += gh;
+            float g = gh * w[j];
+            scratch[j] = g;
+            sg += g;
+            sgx += g * hr[j];
+        }
+        float mg = sg / (float)cols, mgx = sgx / (float)cols, rs = rstd[i];
+#pragma omp simd
+        for (int64_t j = 0; j < cols; ++j) gxr[j] = rs * (scratch[j] - mg - hr[j] * mgx);
+    }
+}

@@ -1,0 +1,183 @@
+"""The fused CPU kernel behind TD-MPC2's LayerNorm -> Mish blocks, and how it is built.
+
+Eager PyTorch evaluates LayerNorm -> Mish as about seven passes over the activations (the
+layer norm, then the one-exponential Mish of :mod:`flatwm.nn.layers`), and the backward as about
+six: at model size 1 they cost more than the matrix products around them. ``cpu_kernels.c`` does
+each direction in one pass per row, vectorised by the compiler.
+
+It is an option, never a requirement. The C file is compiled on first use with the system's C
+compiler (``$CC`` or ``cc``) into ``$FLATWM_CACHE`` (default ``~/.cache/flatwm``), keyed by the
+source, the flags and the CPU, in under a second. Where no compiler works, or with
+``FLATWM_CPU_KERNELS=0``, the eager formulation runs instead, with one warning. It is used for
+contiguous float32 tensors on the CPU; float64 (the official-code oracles) and other devices keep
+the eager path. Values and gradients equal the float64 definitions to float32 rounding
+(``tests/unit/test_cpu_kernels.py``). Second derivatives (Hessian-vector products) recompute the
+block eagerly and differentiate that, so they are exact too.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+_SOURCE = Path(__file__).with_name("cpu_kernels.c")
+_FLAGS = ["-O3", "-march=native", "-fopenmp-simd", "-fno-math-errno", "-fno-trapping-math", "-shared", "-fPIC"]
+_P = ctypes.c_void_p
+_I = ctypes.c_int64
+
+# the profiler's names for the two calls (flatwm.bench counts them as elementwise work)
+FORWARD_EVENT = "flatwm::layer_norm_mish"
+BACKWARD_EVENT = "flatwm::layer_norm_mish_backward"
+
+_lib: ctypes.CDLL | None = None
+_tried = False
+
+
+def _cpu_signature() -> str:
+    """The CPU's model and feature flags: a library built with -march=native runs only where they match."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.processor() or platform.machine()
+    keep = [line for line in lines if line.startswith(("model name", "flags"))][:2]
+    return "\n".join(keep) or platform.machine()
+
+
+def _build() -> Path:
+    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if compiler is None:
+        raise RuntimeError("no C compiler found (set CC, or install cc / gcc)")
+    source = _SOURCE.read_bytes()
+    key = hashlib.sha256(source + " ".join([compiler, *_FLAGS, _cpu_signature()]).encode()).hexdigest()[:16]
+    cache = Path(os.environ.get("FLATWM_CACHE", Path.home() / ".cache" / "flatwm")) / "kernels"
+    target = cache / f"cpu_kernels-{key}.so"
+    if target.exists():
+        return target
+    cache.mkdir(parents=True, exist_ok=True)
+    # compile to a private name, then rename: sweep workers may build at the same moment
+    with tempfile.TemporaryDirectory(dir=cache) as tmp:
+        built = Path(tmp) / target.name
+        result = subprocess.run(
+            [compiler, *_FLAGS, str(_SOURCE), "-o", str(built), "-lm"], capture_output=True, text=True, check=False
+        )
+        if result.returncode != 0:
+            raise RuntimeError(f"{compiler} failed on {_SOURCE.name}: {result.stderr.strip()[-2000:]}")
+        os.replace(built, target)
+    return target
+
+
+def library() -> ctypes.CDLL | None:
+    """The compiled kernels, built on the first call; None when disabled or when building failed."""
+    global _lib, _tried
+    if _tried:
+        return _lib
+    _tried = True
+    if os.environ.get("FLATWM_CPU_KERNELS", "1") == "0":
+        return None
+    try:
+        lib = ctypes.CDLL(str(_build()))
+    except (OSError, RuntimeError, subprocess.SubprocessError) as err:
+        warnings.warn(f"flatwm's fused CPU kernel is unavailable, using the eager path: {err}", stacklevel=2)
+        return None
+    lib.ln_mish_forward.argtypes = [_P, _P, _P, _P, _P, _P, _I, _I, ctypes.c_float]
+    lib.ln_mish_forward.restype = None
+    lib.ln_mish_backward.argtypes = [_P, _P, _P, _P, _P, _P, _P, _P, _P, _I, _I]
+    lib.ln_mish_backward.restype = None
+    _lib = lib
+    return lib
+
+
+def _ptr(t: Tensor | None) -> int | None:
+    return None if t is None else t.data_ptr()
+
+
+def _forward(lib: ctypes.CDLL, x: Tensor, w: Tensor, b: Tensor, eps: float, save: bool) -> tuple[Tensor, ...]:
+    cols = x.shape[-1]
+    rows = x.numel() // cols
+    y = torch.empty_like(x)
+    xhat = torch.empty_like(x) if save else None
+    rstd = x.new_empty(rows) if save else None
+    with torch.profiler.record_function(FORWARD_EVENT):
+        lib.ln_mish_forward(_ptr(x), _ptr(w), _ptr(b), _ptr(y), _ptr(xhat), _ptr(rstd), rows, cols, eps)
+    return (y, xhat, rstd) if save else (y,)
+
+
+def eager_layer_norm_mish(x: Tensor, w: Tensor, b: Tensor, eps: float) -> Tensor:
+    from flatwm.nn.layers import mish
+
+    return mish(F.layer_norm(x, (x.shape[-1],), w, b, eps))
+
+
+class _LayerNormMish(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx: Any, x: Tensor, w: Tensor, b: Tensor, eps: float) -> Tensor:
+        lib = library()
+        assert lib is not None
+        y, xhat, rstd = _forward(lib, x, w.contiguous(), b.contiguous(), eps, save=True)
+        ctx.save_for_backward(x, w, b, xhat, rstd)
+        ctx.eps = eps
+        return y
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:
+        x, w, b, xhat, rstd = ctx.saved_tensors
+        if torch.is_grad_enabled():
+            # double backward: differentiate the eager block, built on the saved inputs so that the
+            # gradients returned stay functions of them
+            inputs = [t if t.requires_grad else t.detach().requires_grad_() for t in (x, w, b)]
+            out = eager_layer_norm_mish(*inputs, ctx.eps)
+            grads = torch.autograd.grad(out, inputs, grad, create_graph=True)
+            return *(g if need else None for g, need in zip(grads, ctx.needs_input_grad[:3])), None
+        lib = library()
+        assert lib is not None
+        cols = x.shape[-1]
+        rows = x.numel() // cols
+        grad = grad.contiguous()
+        w, b = w.contiguous(), b.contiguous()
+        gx = torch.empty_like(x)
+        gw = torch.zeros(cols, dtype=x.dtype)
+        gb = torch.zeros(cols, dtype=x.dtype)
+        scratch = torch.empty(cols, dtype=x.dtype)
+        with torch.profiler.record_function(BACKWARD_EVENT):
+            lib.ln_mish_backward(
+                _ptr(grad),
+                _ptr(xhat),
+                _ptr(rstd),
+                _ptr(w),
+                _ptr(b),
+                _ptr(gx),
+                _ptr(gw),
+                _ptr(gb),
+                _ptr(scratch),
+                rows,
+                cols,
+            )
+        return gx, gw.to(w.dtype), gb.to(b.dtype), None
+
+
+def _fusable(*tensors: Tensor) -> bool:
+    return all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors) and tensors[0].is_contiguous()
+
+
+def layer_norm_mish(x: Tensor, w: Tensor, b: Tensor, eps: float) -> Tensor:
+    """Mish(LayerNorm(x; w, b, eps)) over the last axis: fused on the CPU in float32, eager otherwise."""
+    # under torch.compile the compiler fuses the eager block itself (a foreign call would break its graph)
+    if not _fusable(x, w, b) or x.numel() == 0 or torch.compiler.is_compiling() or library() is None:
+        return eager_layer_norm_mish(x, w, b, eps)
+    if torch.is_grad_enabled() and (x.requires_grad or w.requires_grad or b.requires_grad):
+        return _LayerNormMish.apply(x, w, b, eps)
+    lib = library()
+    assert lib is not None
+    return _forward(lib, x, w.contiguous(), b.contiguous(), eps, save=False)[0]

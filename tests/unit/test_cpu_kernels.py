@@ -1,0 +1,144 @@
+"""The fused LayerNorm -> Mish CPU kernel against the float64 definitions, and its fallbacks."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from flatwm.nn import NormedLinear, cpu_kernels
+from flatwm.nn.cpu_kernels import eager_layer_norm_mish, layer_norm_mish
+
+EPS = 1e-5
+
+
+@pytest.fixture
+def kernel() -> object:
+    lib = cpu_kernels.library()
+    if lib is None:
+        pytest.skip("no C compiler: the fused kernel could not be built")
+    return lib
+
+
+def _reference(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return F.mish(F.layer_norm(x, (x.shape[-1],), w, b, EPS))
+
+
+def _inputs(shape: tuple[int, ...], gain: float, seed: int) -> tuple[torch.Tensor, ...]:
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(shape, generator=g) * 3 + 1
+    w = torch.randn(shape[-1], generator=g) * gain + 1
+    b = torch.randn(shape[-1], generator=g) * 0.3
+    return x, w, b
+
+
+@pytest.mark.parametrize("gain", [0.5, 30.0])  # 30: pre-activations past both clamps (-87 and 20)
+def test_values_and_gradients_equal_the_float64_definition(kernel: object, gain: float) -> None:
+    x, w, b = (t.requires_grad_() for t in _inputs((3, 40, 384), gain, seed=1))
+    grad = torch.randn(3, 40, 384, generator=torch.Generator().manual_seed(2))
+    y = layer_norm_mish(x, w, b, EPS)
+    assert y.grad_fn is not None and "LayerNormMish" in type(y.grad_fn).__name__  # the fused path ran
+    got = (y, *torch.autograd.grad(y, (x, w, b), grad))
+    xd, wd, bd = (t.detach().double().requires_grad_() for t in (x, w, b))
+    yd = _reference(xd, wd, bd)
+    want = (yd, *torch.autograd.grad(yd, (xd, wd, bd), grad.double()))
+    ye = eager_layer_norm_mish(x, w, b, EPS)  # float32 eager: the rounding a float32 path is allowed
+    eager = (ye, *torch.autograd.grad(ye, (x, w, b), grad))
+    for name, a, ref, e in zip(("y", "dx", "dw", "db"), got, want, eager):
+        scale = ref.abs().max().item()
+        err = (a.double() - ref).abs().max().item() / scale
+        eager_err = (e.double() - ref).abs().max().item() / scale
+        assert err < max(4 * eager_err, 1e-6), (name, err, eager_err)
+
+
+def test_saturated_tails(kernel: object) -> None:
+    """Far right Mish is the identity, far left it vanishes: both must come out so, not overflow."""
+    x = torch.tensor([[-1.0, 1.0] * 8])  # normalises to -+0.999995; the weights then place it
+    w = torch.tensor([300.0, 300.0] * 8)
+    y = layer_norm_mish(x, w, torch.zeros(16), EPS)
+    want = _reference(x.double(), w.double(), torch.zeros(16, dtype=torch.float64))
+    assert torch.isfinite(y).all()
+    assert (y[0, 1::2].double() - want[0, 1::2]).abs().max().item() < 1e-4  # ~ 300, 1 ulp is 3e-5
+    assert y[0, ::2].abs().max().item() < 1e-30  # the true value, -300 e^-300, is 0 in float32
+
+
+def test_second_derivatives_through_the_fused_block(kernel: object) -> None:
+    x, w, b = _inputs((64, 384), 0.5, seed=3)
+    v = torch.randn(64, 384, generator=torch.Generator().manual_seed(4))
+
+    def hvp(fn, xx: torch.Tensor, ww: torch.Tensor, bb: torch.Tensor) -> torch.Tensor:
+        xx = xx.clone().requires_grad_()
+        (g,) = torch.autograd.grad(fn(xx, ww, bb, EPS).pow(2).sum(), xx, create_graph=True)
+        return torch.autograd.grad(g, xx, v.to(xx.dtype))[0]
+
+    got = hvp(layer_norm_mish, x, w, b)
+    want = hvp(lambda a, c, d, e: _reference(a, c, d), x.double(), w.double(), b.double())
+    eager = hvp(eager_layer_norm_mish, x, w, b)
+    scale = want.abs().max().item()
+    err, eager_err = ((t.double() - want).abs().max().item() / scale for t in (got, eager))
+    assert err < max(4 * eager_err, 1e-5), (err, eager_err)
+    # and with respect to the weights, as SAM's term mode and the Hessian diagnostics need
+    ww = w.clone().requires_grad_()
+    (gw,) = torch.autograd.grad(layer_norm_mish(x, ww, b, EPS).sum(), ww, create_graph=True)
+    assert gw.requires_grad
+
+
+def test_nan_passes_through(kernel: object) -> None:
+    x, w, b = _inputs((4, 32), 0.5, seed=5)
+    x[1, 3] = float("nan")
+    y = layer_norm_mish(x, w, b, EPS)
+    assert torch.isnan(y[1]).all() and torch.isfinite(y[[0, 2, 3]]).all()
+
+
+def test_normed_linear_takes_the_fused_path_and_keeps_its_keys(kernel: object) -> None:
+    torch.manual_seed(0)
+    layer = NormedLinear(24, 384)
+    assert sorted(layer.state_dict()) == ["bias", "ln.bias", "ln.weight", "weight"]
+    x = torch.randn(50, 24)
+    fused = layer(x)
+    assert fused.grad_fn is not None and "LayerNormMish" in type(fused.grad_fn).__name__
+    want = _reference(
+        F.linear(x.double(), layer.weight.double(), layer.bias.double()),
+        layer.ln.weight.double(),
+        layer.ln.bias.double(),
+    )
+    assert (fused.double() - want).abs().max().item() < 1e-5
+    with torch.no_grad():
+        assert torch.equal(layer(x), fused.detach())  # planning (no graph) gives the same numbers
+
+
+def test_float64_and_non_contiguous_inputs_keep_the_eager_path() -> None:
+    x, w, b = _inputs((8, 32), 0.5, seed=6)
+    assert torch.equal(
+        layer_norm_mish(x.double(), w.double(), b.double(), EPS),
+        eager_layer_norm_mish(x.double(), w.double(), b.double(), EPS),
+    )
+    xt = torch.randn(32, 8).t()
+    assert torch.equal(layer_norm_mish(xt, w, b, EPS), eager_layer_norm_mish(xt, w, b, EPS))
+
+
+def test_disabled_or_unbuildable_falls_back_with_one_warning(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
+    x, w, b = _inputs((8, 32), 0.5, seed=7)
+    monkeypatch.setattr(cpu_kernels, "_tried", False)
+    monkeypatch.setattr(cpu_kernels, "_lib", None)
+    monkeypatch.setenv("FLATWM_CPU_KERNELS", "0")
+    assert cpu_kernels.library() is None
+    assert torch.equal(layer_norm_mish(x, w, b, EPS), eager_layer_norm_mish(x, w, b, EPS))
+
+    monkeypatch.setattr(cpu_kernels, "_tried", False)
+    monkeypatch.delenv("FLATWM_CPU_KERNELS")
+    monkeypatch.setenv("FLATWM_CACHE", str(tmp_path))
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
+    with pytest.warns(UserWarning, match="no-such-compiler"):
+        assert cpu_kernels.library() is None
+    assert torch.equal(layer_norm_mish(x, w, b, EPS), eager_layer_norm_mish(x, w, b, EPS))
+    assert not list((tmp_path / "kernels").glob("*.so"))
+
+
+def test_the_build_is_cached_by_source_flags_and_cpu(kernel: object, monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
+    monkeypatch.setenv("FLATWM_CACHE", str(tmp_path))
+    first = cpu_kernels._build()
+    mtime = first.stat().st_mtime_ns
+    assert cpu_kernels._build() == first and first.stat().st_mtime_ns == mtime  # reused, not rebuilt
+    monkeypatch.setattr(cpu_kernels, "_cpu_signature", lambda: "another cpu")
+    assert cpu_kernels._build() != first
