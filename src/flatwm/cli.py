@@ -394,7 +394,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 def cmd_collect(overrides: Sequence[str]) -> int:
     from tqdm import tqdm
 
-    from flatwm.buffers.datasets import CollectConfig, collect
+    from flatwm.buffers.datasets import CollectConfig, collect, partial_path
     from flatwm.envs import make
 
     cfg = build(CollectConfig, parse_overrides(overrides))
@@ -402,18 +402,26 @@ def cmd_collect(overrides: Sequence[str]) -> int:
     env = make(cfg.task, cfg.seed, cfg.env_import)  # refuse an unknown task before anything runs
     total = cfg.episodes * env.max_episode_steps
     env.close()
-    with tqdm(total=total, desc=f"collect {cfg.task}", unit="step", disable=not cfg.progress) as bar:
-        data = collect(
-            cfg.task,
-            path,
-            cfg.episodes,
-            cfg.seed,
-            cfg.behaviour,
-            cfg.source,
-            cfg.random_prob,
-            cfg.env_import,
-            bar.update,
-        )
+    partial = partial_path(path)
+    if partial.exists() and cfg.behaviour != "replay":
+        print(f"flatwm collect: going on from the whole episodes in {partial}")
+    try:
+        with tqdm(total=total, desc=f"collect {cfg.task}", unit="step", disable=not cfg.progress) as bar:
+            data = collect(
+                cfg.task,
+                path,
+                cfg.episodes,
+                cfg.seed,
+                cfg.behaviour,
+                cfg.source,
+                cfg.random_prob,
+                cfg.env_import,
+                bar.update,
+            )
+    except KeyboardInterrupt:
+        kept = f"whole episodes are kept in {partial}; " if partial.exists() else ""
+        print(f"flatwm collect: interrupted; {kept}the same command goes on from there", file=sys.stderr)
+        return 130
     steps = sum(int(ep["obs"].shape[0]) - 1 for ep in data["episodes"])
     print(f"wrote {path}: {len(data['episodes'])} episodes, {steps} transitions ({data['behaviour']})")
     return 0

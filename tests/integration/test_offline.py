@@ -117,6 +117,35 @@ def test_a_planner_dataset_from_an_offline_runs_checkpoint(data_dir: Path, tmp_p
         datasets.collect("dmc/walker-run", tmp_path / "w.pt", 1, behaviour="planner", source=str(run))
 
 
+def test_an_interrupted_collection_goes_on_from_its_last_whole_episode(data_dir: Path, tmp_path: Path) -> None:
+    run = train_offline(offline_cfg(data_dir, tmp_path / "run", updates=3))
+    how = {"seed": 2, "behaviour": "planner", "source": str(run), "random_prob": 0.9}
+    whole = datasets.collect(TASK, tmp_path / "whole.pt", 2, **how)
+
+    class Stop:  # halfway through the second episode (500 steps each)
+        n = 0
+
+        def __call__(self) -> None:
+            self.n += 1
+            if self.n == 750:
+                raise KeyboardInterrupt
+
+    path = tmp_path / "cut.pt"
+    with pytest.raises(KeyboardInterrupt):
+        datasets.collect(TASK, path, 2, tick=Stop(), **how)
+    partial = datasets.partial_path(path)
+    assert not path.exists() and len(torch.load(partial, weights_only=False)["episodes"]) == 1
+    with pytest.raises(ValueError, match="collected with seed=2, not seed=3: run with its settings"):
+        datasets.collect(TASK, path, 2, **{**how, "seed": 3})
+    assert len(torch.load(partial, weights_only=False)["episodes"]) == 1  # the refusal kept it
+    torch.manual_seed(12345)  # the generators' states come from the partial file, not from here
+    cut = datasets.collect(TASK, path, 2, **{**how, "source": str(run / ".." / run.name)})
+    assert not partial.exists()
+    for a, b in zip(whole["episodes"], cut["episodes"], strict=True):
+        for key in ("obs", "action", "reward", "terminated"):
+            torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, equal_nan=True)
+
+
 def test_the_sweep_engine_runs_an_offline_grid_and_counts_a_run_with_its_results_as_complete(
     data_dir: Path, tmp_path: Path
 ) -> None:

@@ -11,9 +11,15 @@ Behaviours:
 * ``random``: uniform random actions in ``[-1, 1]^action_dim`` from ``numpy.random.default_rng(seed)``;
 * ``planner``: a TD-MPC2 checkpoint's agent acting as it acts in training (MPPI, or its policy
   prior with ``mpc=false``, exploration noise included), each action replaced by a uniform
-  random one with probability ``random_prob`` (a mixture);
+  random one with probability ``random_prob`` (a mixture; MPPI warm-starts only from a plan made
+  the step before, so after a uniform action it plans afresh);
 * ``replay``: the episodes a TD-MPC2 run's checkpoint holds in its replay (what that run's
   planner and its random seeding steps collected), in the order stored.
+
+A collection is kept episode by episode in ``<dataset>.pt.partial`` (the episodes so far and every
+generator's state: the environment's, the actions' and torch's), so an interrupted one, run again
+with the same settings, goes on from its last whole episode and ends with the file it would have
+written uninterrupted. A partial file made with other settings is refused, never overwritten.
 """
 
 from __future__ import annotations
@@ -146,7 +152,9 @@ def collect(
             agent, _ = _agent_from(Path(source), task)
             torch.manual_seed(seed)  # the planner's own draws
         what = RANDOM if behaviour == "random" else _planner_text(agent, source, random_prob)
-        out = _roll(task, episodes, seed, agent, random_prob, env_import, tick)
+        where = str(Path(source).resolve()) if source else ""  # however the source is spelled
+        settings = {"task": task, "kind": behaviour, "seed": seed, "source": where, "random_prob": random_prob}
+        out = _roll(task, episodes, seed, agent, random_prob, env_import, tick, _Partial(path, settings))
     data = {
         "task": task,
         "behaviour": what,
@@ -161,6 +169,8 @@ def collect(
     tmp = path.with_name(path.name + ".tmp")
     torch.save(data, tmp)
     tmp.replace(path)
+    if behaviour != "replay":
+        _Partial(path, {}).remove()
     return data
 
 
@@ -170,28 +180,88 @@ def _planner_text(agent: Any, source: str, random_prob: float) -> str:
     return f"the TD-MPC2 checkpoint {source} acting with {how} in training mode (exploration on){mix}"
 
 
+class _Partial:
+    """The episodes collected so far and the generators' states after them, in ``<path>.partial``."""
+
+    def __init__(self, path: Path, settings: dict[str, Any]) -> None:
+        self.path = partial_path(path)
+        self.settings = settings
+
+    def load(self) -> dict[str, Any] | None:
+        if not self.path.exists():
+            return None
+        state = torch.load(self.path, weights_only=False)
+        for key, want in self.settings.items():
+            if state["settings"].get(key) != want:
+                raise ValueError(
+                    f"{self.path} holds {len(state['episodes'])} episodes collected with {key}="
+                    f"{state['settings'].get(key)!r}, not {key}={want!r}: run with its settings to go on, "
+                    "or remove it to start afresh"
+                )
+        return state
+
+    def save(self, episodes: list[dict[str, Tensor]], env: Any, rng: np.random.Generator) -> None:
+        state = {
+            "settings": self.settings,
+            "episodes": episodes,
+            "env_rng": env.rng_state(),
+            "rng": rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+        }
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        torch.save(state, tmp)
+        tmp.replace(self.path)
+
+    def remove(self) -> None:
+        self.path.unlink(missing_ok=True)
+
+
+def partial_path(path: Path) -> Path:
+    """Where an unfinished collection of the dataset ``path`` keeps its whole episodes."""
+    return path.with_name(path.name + ".partial")
+
+
 def _roll(
-    task: str, episodes: int, seed: int, agent: Any, random_prob: float, env_import: str, tick: Any
+    task: str,
+    episodes: int,
+    seed: int,
+    agent: Any,
+    random_prob: float,
+    env_import: str,
+    tick: Any,
+    partial: _Partial | None = None,
 ) -> list[dict[str, Tensor]]:
     env = make(task, seed, env_import)
     rng = np.random.default_rng(seed)
-    out = []
+    out: list[dict[str, Tensor]] = []
     try:
-        for _ in range(episodes):
-            obs, done, t = env.reset(), False, 0
+        state = partial.load() if partial is not None else None
+        if state is not None:
+            out = state["episodes"][:episodes]
+            env.set_rng_state(state["env_rng"])
+            rng.bit_generator.state = state["rng"]
+            torch.set_rng_state(state["torch_rng"])
+        for _ in range(len(out), episodes):
+            obs, done = env.reset(), False
             entries = [entry(obs, torch.full((env.action_dim,), math.nan), math.nan, math.nan)]
+            planned_last = False
             while not done:
                 uniform = torch.from_numpy(rng.uniform(-1.0, 1.0, env.action_dim).astype(np.float32))
                 if agent is None or rng.random() < random_prob:
-                    action = uniform
+                    action, planned_last = uniform, False
                 else:
-                    action = agent.act(obs, t0=t == 0, eval_mode=False)
+                    # MPPI warm-starts from its plan one step before; after a uniform action (or
+                    # at an episode's start) there is none, so it starts afresh
+                    action = agent.act(obs, t0=not planned_last, eval_mode=False)
+                    planned_last = True
                 obs, reward, done, info = env.step(action)
                 entries.append(entry(obs, action, reward, info.get("terminated", 0.0)))
-                t += 1
                 if tick is not None:
                     tick()
             out.append(stack(entries))
+            if partial is not None and len(out) < episodes:
+                partial.save(out, env, rng)
     finally:
         env.close()
     return out
