@@ -102,32 +102,22 @@ def test_an_offline_run_measures_both_splits_and_resumes_bit_for_bit(data_dir: P
         torch.testing.assert_close(a[key], b[key], rtol=0, atol=0)
 
 
-def test_a_planner_dataset_from_an_offline_runs_checkpoint(data_dir: Path, tmp_path: Path) -> None:
+def test_a_planner_dataset_from_an_offline_runs_checkpoint_and_its_resume(data_dir: Path, tmp_path: Path) -> None:
     run = train_offline(offline_cfg(data_dir, tmp_path / "run", updates=3))
-    path = tmp_path / "planned.pt"
-    data = datasets.collect(TASK, path, 1, seed=1, behaviour="planner", source=str(run), random_prob=0.9)
-    again = datasets.collect(
-        TASK, tmp_path / "again.pt", 1, seed=1, behaviour="planner", source=str(run), random_prob=0.9
-    )
-    assert "MPPI" in data["behaviour"] and "probability 0.9" in data["behaviour"]
-    torch.testing.assert_close(data["episodes"][0]["action"], again["episodes"][0]["action"], equal_nan=True)
+    how = {"seed": 1, "behaviour": "planner", "source": str(run), "random_prob": 0.9}
+    whole = datasets.collect(TASK, tmp_path / "whole.pt", 2, **how)
+    assert "MPPI" in whole["behaviour"] and "probability 0.9" in whole["behaviour"]
     with pytest.raises(ValueError, match="holds no episode replay"):
         datasets.collect(TASK, tmp_path / "replay.pt", 1, behaviour="replay", source=str(run))
     with pytest.raises(ValueError, match="was trained on task='dmc/cartpole-swingup', not on task='dmc/walker-run'"):
         datasets.collect("dmc/walker-run", tmp_path / "w.pt", 1, behaviour="planner", source=str(run))
 
-
-def test_an_interrupted_collection_goes_on_from_its_last_whole_episode(data_dir: Path, tmp_path: Path) -> None:
-    run = train_offline(offline_cfg(data_dir, tmp_path / "run", updates=3))
-    how = {"seed": 2, "behaviour": "planner", "source": str(run), "random_prob": 0.9}
-    whole = datasets.collect(TASK, tmp_path / "whole.pt", 2, **how)
-
-    class Stop:  # halfway through the second episode (500 steps each)
+    class Stop:  # early in the second episode (500 steps each)
         n = 0
 
         def __call__(self) -> None:
             self.n += 1
-            if self.n == 750:
+            if self.n == 600:
                 raise KeyboardInterrupt
 
     path = tmp_path / "cut.pt"
@@ -135,13 +125,15 @@ def test_an_interrupted_collection_goes_on_from_its_last_whole_episode(data_dir:
         datasets.collect(TASK, path, 2, tick=Stop(), **how)
     partial = datasets.partial_path(path)
     assert not path.exists() and len(torch.load(partial, weights_only=False)["episodes"]) == 1
-    with pytest.raises(ValueError, match="collected with seed=2, not seed=3: run with its settings"):
+    with pytest.raises(ValueError, match="collected with seed=1, not seed=3: run with its settings"):
         datasets.collect(TASK, path, 2, **{**how, "seed": 3})
     assert len(torch.load(partial, weights_only=False)["episodes"]) == 1  # the refusal kept it
     torch.manual_seed(12345)  # the generators' states come from the partial file, not from here
     cut = datasets.collect(TASK, path, 2, **{**how, "source": str(run / ".." / run.name)})
     assert not partial.exists()
+    # the same episodes as uninterrupted: seeded, and resumed exactly (the planner acts in both)
     for a, b in zip(whole["episodes"], cut["episodes"], strict=True):
+        assert not torch.isnan(a["action"][1:]).any()
         for key in ("obs", "action", "reward", "terminated"):
             torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, equal_nan=True)
 
