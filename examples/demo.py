@@ -4,8 +4,10 @@ A real run of the published algorithm at model size 1 with the paper's DMC radiu
 (sam.rho=2.5e-5). One thing differs from the official schedule, and it is labelled: the *demo
 preset* seeds with 1000 random steps instead of max(1000, 5 x 500) = 2500, so that the return
 rises within 1500 steps: 1000 random ones, the 1000 pretraining updates, 500 planned ones. It
-evaluates before learning and at the end, then prints the evaluation table. Threads follow the
-cores other processes leave free (threads=-1), so a busy machine slows it less.
+evaluates once, at the end (one episode of MPPI costs about as much as 500 training steps'
+planning); the two random-action episodes are the return before learning. It then prints each
+episode's return and the evaluation. Threads follow the cores other processes leave free
+(threads=-1), so a busy machine slows it less.
 
     python examples/demo.py [--steps 1500] [--run-dir runs/demo-...] [key=value ...]
 """
@@ -26,7 +28,8 @@ DEMO_PRESET = {
     "model_size": 1,
     "sam.rho": 2.5e-5,
     "seed_steps": 1000,  # the demo preset's one change: official seeding would be 2500 steps
-    "eval_freq": 1500,  # evaluate before learning and at the end
+    "eval_freq": 1500,  # evaluate at the end
+    "eval_first": False,  # the random seeding episodes show the return before learning
     "eval_episodes": 1,
     "checkpoint_freq": 0,
     "threads": -1,
@@ -47,19 +50,20 @@ def main() -> None:
         f"demo: TD-MPC2 + SAM (rho={cfg.sam.rho:g}, target={cfg.sam.target}) on {cfg.task}, {cfg.steps} steps -> {run_dir}"
     )
     train(cfg)
-    with (run_dir / "eval.csv").open(newline="") as f:
-        evals = list(csv.DictReader(f))
-    print(f"\n{'step':>6s} {'return':>8s} {'|V - V-hat|':>12s} {'wall s':>8s}")
-    for row in evals:
-        print(
-            f"{int(row['step']):6d} {float(row['episode_reward']):8.1f} {float(row['value_abs_error']):12.2f} {float(row['elapsed_time']):8.0f}"
-        )
     with (run_dir / "train.csv").open(newline="") as f:
         episodes = list(csv.DictReader(f))
-    print(
-        "training episodes (return at each episode end): "
-        + ", ".join(f"{int(r['step'])}: {float(r['episode_reward']):.0f}" for r in episodes)
-    )
+    with (run_dir / "eval.csv").open(newline="") as f:
+        evals = list(csv.DictReader(f))
+    print(f"\n{'step':>6s} {'episode':<28s} {'return':>8s} {'|V - V-hat|':>12s} {'wall s':>8s}")
+    for row in episodes:
+        step = int(row["step"])
+        what = "training, random actions" if step <= cfg.seed_steps else "training, MPPI + exploration"
+        print(f"{step:6d} {what:<28s} {float(row['episode_reward']):8.1f} {'':>12s} {float(row['elapsed_time']):8.0f}")
+    for row in evals:
+        print(
+            f"{int(row['step']):6d} {'evaluation, MPPI':<28s} {float(row['episode_reward']):8.1f} "
+            f"{float(row['value_abs_error']):12.2f} {float(row['elapsed_time']):8.0f}"
+        )
     print(f"\nrun directory: {run_dir} (config.json, eval.csv, train.csv, value_error.csv, checkpoint.pt)")
 
 

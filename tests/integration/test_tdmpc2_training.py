@@ -69,7 +69,7 @@ def sam_off_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 # updates tests/unit/test_tdmpc2_update.py checks against a naive SAM, train here in make test-slow
 SAM_VARIANTS = [
     {"sam.rho": 0.0},
-    {"sam.rho": 1e-3, "sam.target": "dynamics", **SHORT},
+    {"sam.rho": 1e-3, "sam.target": "dynamics", **SHORT, "eval_first": False},  # no evaluation at step 0
     *(
         pytest.param(v, marks=pytest.mark.slow)
         for v in (
@@ -97,7 +97,8 @@ def test_smoke_training_writes_every_file(tmp_path: Path, variant: dict, request
     for name in ("config.json", "meta.json", "eval.csv", "train.csv", "value_error.csv", "checkpoint.pt"):
         assert (run_dir / name).exists(), name
     evals = rows(run_dir / "eval.csv")
-    expected = [str(s) for s in range(0, cfg["steps"] + 1, cfg["eval_freq"])]
+    first = 0 if cfg.get("eval_first", True) else cfg["eval_freq"]
+    expected = [str(s) for s in range(first, cfg["steps"] + 1, cfg["eval_freq"])]
     assert [r["step"] for r in evals] == expected and len(expected) >= 2
     assert all(float(r["episode_reward"]) >= 0 or cfg["task"] != TINY["task"] for r in evals)
     assert all(r["seed"] == "1" for r in evals)

@@ -102,6 +102,7 @@ class TDMPC2Config(RunConfig):
         -1, "replay capacity in steps (min with steps); -1: the suite's (HumanoidBench's baseline: 3M; else 1M)"
     )
     seed_steps: int = option(-1, "random-action steps before learning; -1: max(1000, 5 x episode length)")
+    eval_first: bool = option(True, "evaluate before learning, at step 0, as the official trainer does")
     # planning
     mpc: bool = option(True, "plan with MPPI; false acts with the policy prior")
     iterations: int = option(6, "MPPI iterations (+2 when the action has >= 20 dimensions)")

@@ -367,7 +367,7 @@ class Trainer:
                     while s.next_checkpoint <= s.step:
                         s.next_checkpoint += cfg.checkpoint_freq
                     self.save()
-                if s.step % cfg.eval_freq == 0:
+                if s.step % cfg.eval_freq == 0 and (s.step > 0 or cfg.eval_first):
                     s.eval_next = True
                 if done:
                     if s.eval_next:

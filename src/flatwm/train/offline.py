@@ -43,7 +43,16 @@ from flatwm.train.seeding import global_rng_state, set_global_rng_state, set_see
 LOG = "offline.csv"
 FINAL = "final.json"  # written last: its presence says the run is complete
 # the online loop's keys: an offline run counts updates, not environment steps
-ONLINE_ONLY = ("steps", "eval_freq", "eval_episodes", "save_video", "seed_steps", "buffer_size", "checkpoint_freq")
+ONLINE_ONLY = (
+    "steps",
+    "eval_freq",
+    "eval_first",
+    "eval_episodes",
+    "save_video",
+    "seed_steps",
+    "buffer_size",
+    "checkpoint_freq",
+)
 
 
 @dataclass
