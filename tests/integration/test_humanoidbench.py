@@ -181,9 +181,9 @@ def test_tdmpc2_trains_on_the_suite(tmp_path, task: str) -> None:  # noqa: ANN00
         {
             **TINY_TDMPC2,
             "task": task,
-            "seed_steps": 1000,
-            "steps": 1200,
-            "eval_freq": 1200,
+            "seed_steps": 1000,  # at least an episode (the loop's guard): several falls of a random H1
+            "steps": 1050,
+            "eval_freq": 1050,
             "eval_episodes": 1,
             "checkpoint_freq": 0,
             "threads": 1,

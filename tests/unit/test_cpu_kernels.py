@@ -142,3 +142,25 @@ def test_the_build_is_cached_by_source_flags_and_cpu(kernel: object, monkeypatch
     assert cpu_kernels._build() == first and first.stat().st_mtime_ns == mtime  # reused, not rebuilt
     monkeypatch.setattr(cpu_kernels, "_cpu_signature", lambda: "another cpu")
     assert cpu_kernels._build() != first
+
+
+def test_threads_split_rows_and_sum_in_a_fixed_order(kernel: object) -> None:
+    """Rows go to torch's own OpenMP threads; the weight gradients are summed in thread order, so
+    a thread count gives the same bits every time, and other counts differ by rounding only."""
+    x, w, b = (t.requires_grad_() for t in _inputs((256, 384), 0.5, seed=8))
+    grad = torch.randn(256, 384, generator=torch.Generator().manual_seed(9))
+    before = torch.get_num_threads()
+
+    def run(threads: int) -> tuple[torch.Tensor, ...]:
+        torch.set_num_threads(threads)
+        y = layer_norm_mish(x, w, b, EPS)
+        return (y.detach(), *torch.autograd.grad(y, (x, w, b), grad))
+
+    try:
+        one, two, again = run(1), run(2), run(2)
+    finally:
+        torch.set_num_threads(before)
+    assert all(torch.equal(a, c) for a, c in zip(two, again))
+    assert torch.equal(one[0], two[0]) and torch.equal(one[1], two[1])  # row-wise: the same arithmetic
+    for a, c in zip(one[2:], two[2:]):
+        torch.testing.assert_close(a, c, rtol=1e-5, atol=1e-5)

@@ -10,7 +10,15 @@
  */
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
+#ifdef _OPENMP
+#include <omp.h>
+#endif
+
+/* Rows are split across OpenMP threads (torch's own runtime, see cpu_kernels.py) from this many
+ * elements on; below it one thread is faster than waking the others. */
+#define PARALLEL_MIN 32768
 
 /* exp(x) for x in [-87, 20]: 2^k p(r), k = round(x / ln 2), r = x - k ln 2 (ln 2 split in two
  * for exact reduction), p a degree-7 polynomial for exp on [-ln2/2, ln2/2]; within 2 ulp.
@@ -45,6 +53,7 @@ static inline float row_mean(const float* x, int64_t n) {
  * normalised rows and 1 / std are stored for the backward. */
 void ln_mish_forward(const float* x, const float* w, const float* b, float* y, float* xhat, float* rstd,
                      int64_t rows, int64_t cols, float eps) {
+#pragma omp parallel for schedule(static) if (rows * cols >= PARALLEL_MIN)
     for (int64_t i = 0; i < rows; ++i) {
         const float* xr = x + i * cols;
         float* yr = y + i * cols;
@@ -72,33 +81,67 @@ void ln_mish_forward(const float* x, const float* w, const float* b, float* y, f
     }
 }
 
-/* Given dL/dy, dL/dx for each row, and dL/dw, dL/db summed over the rows into gw, gb (which the
- * caller zeroes). Mish'(h) = t + h sigmoid(h) (1 - t^2); the LayerNorm backward is
- * rstd (g - mean(g) - xhat mean(g xhat)) with g = dL/dxhat = dL/dh w. `scratch` holds one row. */
-void ln_mish_backward(const float* gy, const float* xhat, const float* rstd, const float* w, const float* b,
-                      float* gx, float* gw, float* gb, float* scratch, int64_t rows, int64_t cols) {
-    for (int64_t i = 0; i < rows; ++i) {
-        const float* gyr = gy + i * cols;
-        const float* hr = xhat + i * cols;
-        float* gxr = gx + i * cols;
-        float sg = 0.f, sgx = 0.f;
+/* Given dL/dy, dL/dx for each row, and dL/dw, dL/db summed over the rows into gw, gb. Mish'(h) =
+ * t + h sigmoid(h) (1 - t^2); the LayerNorm backward is rstd (g - mean(g) - xhat mean(g xhat))
+ * with g = dL/dxhat = dL/dh w. Each thread sums its rows' dL/dw, dL/db into a slice of its own,
+ * added up afterwards in thread order: the same threads give the same sums, bit for bit.
+ * Returns 0, or -1 if its scratch memory was refused. */
+int ln_mish_backward(const float* gy, const float* xhat, const float* rstd, const float* w, const float* b,
+                     float* gx, float* gw, float* gb, int64_t rows, int64_t cols) {
+    int parallel = rows * cols >= PARALLEL_MIN;
+    int slots = 1;
+#ifdef _OPENMP
+    if (parallel) slots = omp_get_max_threads();
+#endif
+    /* per thread: one row of dL/dxhat, then its dL/dw and dL/db sums */
+    float* scratch = calloc((size_t)slots * 3 * (size_t)cols, sizeof(float));
+    if (scratch == NULL) return -1;
+#pragma omp parallel num_threads(slots) if (parallel)
+    {
+        int me = 0;
+#ifdef _OPENMP
+        me = omp_get_thread_num();
+#endif
+        float* g = scratch + (size_t)me * 3 * (size_t)cols;
+        float* tgw = g + cols;
+        float* tgb = g + 2 * cols;
+#pragma omp for schedule(static)
+        for (int64_t i = 0; i < rows; ++i) {
+            const float* gyr = gy + i * cols;
+            const float* hr = xhat + i * cols;
+            float* gxr = gx + i * cols;
+            float sg = 0.f, sgx = 0.f;
 #pragma omp simd reduction(+ : sg, sgx)
-        for (int64_t j = 0; j < cols; ++j) {
-            float h = hr[j] * w[j] + b[j];
-            float e = exp_reduced(clamp_exp_arg(h));
-            float n = e * (e + 2.f);
-            float t = n / (n + 2.f);
-            float sig = e / (e + 1.f);
-            float gh = gyr[j] * (t + h * sig * (1.f - t * t));
-            gw[j] += gh * hr[j];
-            gb[j] += gh;
-            float g = gh * w[j];
-            scratch[j] = g;
-            sg += g;
-            sgx += g * hr[j];
-        }
-        float mg = sg / (float)cols, mgx = sgx / (float)cols, rs = rstd[i];
+            for (int64_t j = 0; j < cols; ++j) {
+                float h = hr[j] * w[j] + b[j];
+                float e = exp_reduced(clamp_exp_arg(h));
+                float n = e * (e + 2.f);
+                float t = n / (n + 2.f);
+                float sig = e / (e + 1.f);
+                float gh = gyr[j] * (t + h * sig * (1.f - t * t));
+                tgw[j] += gh * hr[j];
+                tgb[j] += gh;
+                float gj = gh * w[j];
+                g[j] = gj;
+                sg += gj;
+                sgx += gj * hr[j];
+            }
+            float mg = sg / (float)cols, mgx = sgx / (float)cols, rs = rstd[i];
 #pragma omp simd
-        for (int64_t j = 0; j < cols; ++j) gxr[j] = rs * (scratch[j] - mg - hr[j] * mgx);
+            for (int64_t j = 0; j < cols; ++j) gxr[j] = rs * (g[j] - mg - hr[j] * mgx);
+        }
     }
+    for (int64_t j = 0; j < cols; ++j) {
+        gw[j] = 0.f;
+        gb[j] = 0.f;
+    }
+    for (int s = 0; s < slots; ++s) {
+        const float* part = scratch + (size_t)s * 3 * (size_t)cols;
+        for (int64_t j = 0; j < cols; ++j) {
+            gw[j] += part[cols + j];
+            gb[j] += part[2 * cols + j];
+        }
+    }
+    free(scratch);
+    return 0;
 }

@@ -55,12 +55,31 @@ def _cpu_signature() -> str:
     return "\n".join(keep) or platform.machine()
 
 
+def _torch_uses_libgomp() -> bool:
+    """True where torch's threads come from a GNU OpenMP runtime already loaded in this process.
+
+    The kernel is then built with ``-fopenmp``: its ``libgomp.so.1`` resolves to that same
+    runtime, so it splits rows over torch's own threads (and follows ``torch.set_num_threads``)
+    rather than starting a second pool that would fight torch's for the cores."""
+    if "parallel backend: OpenMP" not in torch.__config__.parallel_info():
+        return False
+    try:
+        return "libgomp" in Path("/proc/self/maps").read_text()
+    except OSError:
+        return False
+
+
+def _flags() -> list[str]:
+    return [*_FLAGS, "-fopenmp"] if _torch_uses_libgomp() else _FLAGS
+
+
 def _build() -> Path:
     compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if compiler is None:
         raise RuntimeError("no C compiler found (set CC, or install cc / gcc)")
     source = _SOURCE.read_bytes()
-    key = hashlib.sha256(source + " ".join([compiler, *_FLAGS, _cpu_signature()]).encode()).hexdigest()[:16]
+    flags = _flags()
+    key = hashlib.sha256(source + " ".join([compiler, *flags, _cpu_signature()]).encode()).hexdigest()[:16]
     cache = Path(os.environ.get("FLATWM_CACHE", Path.home() / ".cache" / "flatwm")) / "kernels"
     target = cache / f"cpu_kernels-{key}.so"
     if target.exists():
@@ -70,7 +89,7 @@ def _build() -> Path:
     with tempfile.TemporaryDirectory(dir=cache) as tmp:
         built = Path(tmp) / target.name
         result = subprocess.run(
-            [compiler, *_FLAGS, str(_SOURCE), "-o", str(built), "-lm"], capture_output=True, text=True, check=False
+            [compiler, *flags, str(_SOURCE), "-o", str(built), "-lm"], capture_output=True, text=True, check=False
         )
         if result.returncode != 0:
             raise RuntimeError(f"{compiler} failed on {_SOURCE.name}: {result.stderr.strip()[-2000:]}")
@@ -93,8 +112,8 @@ def library() -> ctypes.CDLL | None:
         return None
     lib.ln_mish_forward.argtypes = [_P, _P, _P, _P, _P, _P, _I, _I, ctypes.c_float]
     lib.ln_mish_forward.restype = None
-    lib.ln_mish_backward.argtypes = [_P, _P, _P, _P, _P, _P, _P, _P, _P, _I, _I]
-    lib.ln_mish_backward.restype = None
+    lib.ln_mish_backward.argtypes = [_P, _P, _P, _P, _P, _P, _P, _P, _I, _I]
+    lib.ln_mish_backward.restype = ctypes.c_int
     _lib = lib
     return lib
 
@@ -147,23 +166,12 @@ class _LayerNormMish(torch.autograd.Function):
         grad = grad.contiguous()
         w, b = w.contiguous(), b.contiguous()
         gx = torch.empty_like(x)
-        gw = torch.zeros(cols, dtype=x.dtype)
-        gb = torch.zeros(cols, dtype=x.dtype)
-        scratch = torch.empty(cols, dtype=x.dtype)
+        gw = torch.empty(cols, dtype=x.dtype)
+        gb = torch.empty(cols, dtype=x.dtype)
         with torch.profiler.record_function(BACKWARD_EVENT):
-            lib.ln_mish_backward(
-                _ptr(grad),
-                _ptr(xhat),
-                _ptr(rstd),
-                _ptr(w),
-                _ptr(b),
-                _ptr(gx),
-                _ptr(gw),
-                _ptr(gb),
-                _ptr(scratch),
-                rows,
-                cols,
-            )
+            failed = lib.ln_mish_backward(*map(_ptr, (grad, xhat, rstd, w, b, gx, gw, gb)), rows, cols)
+        if failed:
+            raise MemoryError(f"the fused LayerNorm -> Mish backward could not allocate {3 * cols} floats per thread")
         return gx, gw.to(w.dtype), gb.to(b.dtype), None
 
 
