@@ -164,3 +164,18 @@ def test_threads_split_rows_and_sum_in_a_fixed_order(kernel: object) -> None:
     assert torch.equal(one[0], two[0]) and torch.equal(one[1], two[1])  # row-wise: the same arithmetic
     for a, c in zip(one[2:], two[2:]):
         torch.testing.assert_close(a, c, rtol=1e-5, atol=1e-5)
+
+
+def test_the_profiler_sees_the_fused_calls_and_the_benchmark_counts_them_as_elementwise(kernel: object) -> None:
+    from flatwm.bench import ELEMENTWISE_OPS, profile_case
+
+    x, w, b = (t.requires_grad_() for t in _inputs((512, 384), 0.5, seed=10))
+
+    def step() -> None:
+        layer_norm_mish(x, w, b, EPS).sum().backward()
+
+    profile = profile_case(step, torch.device("cpu"), peak_gflops=1.0, calls=2)
+    names = [name for name, _ in profile["top_ops"]]
+    assert cpu_kernels.FORWARD_EVENT in names and cpu_kernels.BACKWARD_EVENT in names
+    assert {cpu_kernels.FORWARD_EVENT, cpu_kernels.BACKWARD_EVENT} <= ELEMENTWISE_OPS
+    assert profile["shares"]["elementwise"] > 0.3  # the fused passes are most of this step

@@ -17,6 +17,7 @@ block eagerly and differentiate that, so they are exact too.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import hashlib
 import os
@@ -118,6 +119,12 @@ def library() -> ctypes.CDLL | None:
     return lib
 
 
+def _labelled(name: str) -> contextlib.AbstractContextManager[Any]:
+    """The call named in the profiler's record when one is recording; nothing otherwise (entering
+    a record_function costs more than a small kernel)."""
+    return torch.profiler.record_function(name) if torch.autograd._profiler_enabled() else contextlib.nullcontext()
+
+
 def _ptr(t: Tensor | None) -> int | None:
     return None if t is None else t.data_ptr()
 
@@ -128,7 +135,7 @@ def _forward(lib: ctypes.CDLL, x: Tensor, w: Tensor, b: Tensor, eps: float, save
     y = torch.empty_like(x)
     xhat = torch.empty_like(x) if save else None
     rstd = x.new_empty(rows) if save else None
-    with torch.profiler.record_function(FORWARD_EVENT):
+    with _labelled(FORWARD_EVENT):
         lib.ln_mish_forward(_ptr(x), _ptr(w), _ptr(b), _ptr(y), _ptr(xhat), _ptr(rstd), rows, cols, eps)
     return (y, xhat, rstd) if save else (y,)
 
@@ -168,7 +175,7 @@ class _LayerNormMish(torch.autograd.Function):
         gx = torch.empty_like(x)
         gw = torch.empty(cols, dtype=x.dtype)
         gb = torch.empty(cols, dtype=x.dtype)
-        with torch.profiler.record_function(BACKWARD_EVENT):
+        with _labelled(BACKWARD_EVENT):
             failed = lib.ln_mish_backward(*map(_ptr, (grad, xhat, rstd, w, b, gx, gw, gb)), rows, cols)
         if failed:
             raise MemoryError(f"the fused LayerNorm -> Mish backward could not allocate {3 * cols} floats per thread")

@@ -102,6 +102,7 @@ class TDMPC2WorldModel(nn.Module):
                 head[-1].weight.zero_()
         self.target_Qs = copy.deepcopy(self.Qs).requires_grad_(False)
         self.two_hot = TwoHot(d.num_bins, d.vmin, d.vmax)
+        self._listed: tuple[list[nn.Module], list[nn.Module]] | None = None  # see train()
 
     def component(self, name: str) -> nn.Module:
         modules = {
@@ -130,8 +131,16 @@ class TDMPC2WorldModel(nn.Module):
         return counts
 
     def train(self, mode: bool = True) -> TDMPC2WorldModel:
-        super().train(mode)
-        self.target_Qs.train(False)  # no dropout in the targets
+        # every update switches train -> eval: walking the module tree each time cost about 5 ms
+        # per update at the tests' tiny sizes, so the modules are listed once (the tree is fixed)
+        if self._listed is None:
+            targets = set(self.target_Qs.modules())
+            self._listed = ([m for m in self.modules() if m not in targets], list(targets))
+        live, targets = self._listed
+        for module in live:
+            module.training = mode
+        for module in targets:
+            module.training = False  # no dropout in the targets
         return self
 
     @torch.no_grad()
