@@ -105,6 +105,20 @@ def test_normed_linear_takes_the_fused_path_and_keeps_its_keys(kernel: object) -
     assert (fused.double() - want).abs().max().item() < 1e-5
     with torch.no_grad():
         assert torch.equal(layer(x), fused.detach())  # planning (no graph) gives the same numbers
+    # the Linear's bias is added inside the fused pass: its gradient, and the others, as defined
+    grad = torch.randn(50, 384, generator=torch.Generator().manual_seed(11))
+    x.requires_grad_()
+    got = torch.autograd.grad(layer(x), [x, *layer.parameters()], grad)
+    ref = NormedLinear(24, 384).double()
+    ref.load_state_dict(layer.state_dict())
+    xd = x.detach().double().requires_grad_()
+    want = torch.autograd.grad(
+        _reference(F.linear(xd, ref.weight, ref.bias), ref.ln.weight, ref.ln.bias),
+        [xd, *ref.parameters()],
+        grad.double(),
+    )
+    for a, r in zip(got, want):
+        assert (a.double() - r).abs().max().item() <= 1e-5 * r.abs().max().item() + 1e-7
 
 
 def test_float64_and_non_contiguous_inputs_keep_the_eager_path() -> None:

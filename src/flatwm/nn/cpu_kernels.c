@@ -42,26 +42,23 @@ static inline float exp_reduced(float x) {
 
 static inline float clamp_exp_arg(float h) { return h > 20.f ? 20.f : (h < -87.f ? -87.f : h); }
 
-static inline float row_mean(const float* x, int64_t n) {
-    float s = 0.f;
-#pragma omp simd reduction(+ : s)
-    for (int64_t j = 0; j < n; ++j) s += x[j];
-    return s / (float)n;
-}
-
-/* y = Mish(LayerNorm(x) w + b) for each of `rows` rows of `cols`. When xhat is not NULL the
+/* y = Mish(LayerNorm(x + c) w + b) for each of `rows` rows of `cols` (c: the preceding Linear
+ * layer's bias, added here rather than in a pass of its own). When xhat is not NULL the
  * normalised rows and 1 / std are stored for the backward. */
-void ln_mish_forward(const float* x, const float* w, const float* b, float* y, float* xhat, float* rstd,
-                     int64_t rows, int64_t cols, float eps) {
+void ln_mish_forward(const float* x, const float* c, const float* w, const float* b, float* y, float* xhat,
+                     float* rstd, int64_t rows, int64_t cols, float eps) {
 #pragma omp parallel for schedule(static) if (rows * cols >= PARALLEL_MIN)
     for (int64_t i = 0; i < rows; ++i) {
         const float* xr = x + i * cols;
         float* yr = y + i * cols;
-        float mean = row_mean(xr, cols);
+        float s = 0.f;
+#pragma omp simd reduction(+ : s)
+        for (int64_t j = 0; j < cols; ++j) s += xr[j] + c[j];
+        float mean = s / (float)cols;
         float v = 0.f;
 #pragma omp simd reduction(+ : v)
         for (int64_t j = 0; j < cols; ++j) {
-            float d = xr[j] - mean;
+            float d = xr[j] + c[j] - mean;
             v += d * d;
         }
         float rs = 1.0f / sqrtf(v / (float)cols + eps);
@@ -69,11 +66,11 @@ void ln_mish_forward(const float* x, const float* w, const float* b, float* y, f
             float* hr = xhat + i * cols;
             rstd[i] = rs;
 #pragma omp simd
-            for (int64_t j = 0; j < cols; ++j) hr[j] = (xr[j] - mean) * rs;
+            for (int64_t j = 0; j < cols; ++j) hr[j] = (xr[j] + c[j] - mean) * rs;
         }
 #pragma omp simd
         for (int64_t j = 0; j < cols; ++j) {
-            float h = (xr[j] - mean) * rs * w[j] + b[j];
+            float h = (xr[j] + c[j] - mean) * rs * w[j] + b[j];
             float e = exp_reduced(clamp_exp_arg(h));
             float n = e * (e + 2.f);
             yr[j] = h * (n / (n + 2.f));
@@ -81,20 +78,21 @@ void ln_mish_forward(const float* x, const float* w, const float* b, float* y, f
     }
 }
 
-/* Given dL/dy, dL/dx for each row, and dL/dw, dL/db summed over the rows into gw, gb. Mish'(h) =
+/* Given dL/dy, dL/dx for each row, and dL/dw, dL/db, dL/dc summed over the rows into gw, gb, gc
+ * (dL/dc is the sum of the rows of dL/dx: c is added to every row). Mish'(h) =
  * t + h sigmoid(h) (1 - t^2); the LayerNorm backward is rstd (g - mean(g) - xhat mean(g xhat))
  * with g = dL/dxhat = dL/dh w. Each thread sums its rows' dL/dw, dL/db into a slice of its own,
  * added up afterwards in thread order: the same threads give the same sums, bit for bit.
  * Returns 0, or -1 if its scratch memory was refused. */
 int ln_mish_backward(const float* gy, const float* xhat, const float* rstd, const float* w, const float* b,
-                     float* gx, float* gw, float* gb, int64_t rows, int64_t cols) {
+                     float* gx, float* gw, float* gb, float* gc, int64_t rows, int64_t cols) {
     int parallel = rows * cols >= PARALLEL_MIN;
     int slots = 1;
 #ifdef _OPENMP
     if (parallel) slots = omp_get_max_threads();
 #endif
-    /* per thread: one row of dL/dxhat, then its dL/dw and dL/db sums */
-    float* scratch = calloc((size_t)slots * 3 * (size_t)cols, sizeof(float));
+    /* per thread: one row of dL/dxhat, then its dL/dw, dL/db and dL/dc sums */
+    float* scratch = calloc((size_t)slots * 4 * (size_t)cols, sizeof(float));
     if (scratch == NULL) return -1;
 #pragma omp parallel num_threads(slots) if (parallel)
     {
@@ -102,9 +100,10 @@ int ln_mish_backward(const float* gy, const float* xhat, const float* rstd, cons
 #ifdef _OPENMP
         me = omp_get_thread_num();
 #endif
-        float* g = scratch + (size_t)me * 3 * (size_t)cols;
+        float* g = scratch + (size_t)me * 4 * (size_t)cols;
         float* tgw = g + cols;
         float* tgb = g + 2 * cols;
+        float* tgc = g + 3 * cols;
 #pragma omp for schedule(static)
         for (int64_t i = 0; i < rows; ++i) {
             const float* gyr = gy + i * cols;
@@ -128,18 +127,24 @@ int ln_mish_backward(const float* gy, const float* xhat, const float* rstd, cons
             }
             float mg = sg / (float)cols, mgx = sgx / (float)cols, rs = rstd[i];
 #pragma omp simd
-            for (int64_t j = 0; j < cols; ++j) gxr[j] = rs * (g[j] - mg - hr[j] * mgx);
+            for (int64_t j = 0; j < cols; ++j) {
+                float gj = rs * (g[j] - mg - hr[j] * mgx);
+                gxr[j] = gj;
+                tgc[j] += gj;
+            }
         }
     }
     for (int64_t j = 0; j < cols; ++j) {
         gw[j] = 0.f;
         gb[j] = 0.f;
+        gc[j] = 0.f;
     }
     for (int s = 0; s < slots; ++s) {
-        const float* part = scratch + (size_t)s * 3 * (size_t)cols;
+        const float* part = scratch + (size_t)s * 4 * (size_t)cols;
         for (int64_t j = 0; j < cols; ++j) {
             gw[j] += part[cols + j];
             gb[j] += part[2 * cols + j];
+            gc[j] += part[3 * cols + j];
         }
     }
     free(scratch);

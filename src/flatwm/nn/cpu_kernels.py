@@ -118,9 +118,9 @@ def library() -> ctypes.CDLL | None:
     except (OSError, RuntimeError, subprocess.SubprocessError) as err:
         warnings.warn(f"flatwm's fused CPU kernel is unavailable, using the eager path: {err}", stacklevel=2)
         return None
-    lib.ln_mish_forward.argtypes = [_P, _P, _P, _P, _P, _P, _I, _I, ctypes.c_float]
+    lib.ln_mish_forward.argtypes = [_P, _P, _P, _P, _P, _P, _P, _I, _I, ctypes.c_float]
     lib.ln_mish_forward.restype = None
-    lib.ln_mish_backward.argtypes = [_P, _P, _P, _P, _P, _P, _P, _P, _I, _I]
+    lib.ln_mish_backward.argtypes = [_P, _P, _P, _P, _P, _P, _P, _P, _P, _I, _I]
     lib.ln_mish_backward.restype = ctypes.c_int
     _lib = lib
     return lib
@@ -136,43 +136,46 @@ def _ptr(t: Tensor | None) -> int | None:
     return None if t is None else t.data_ptr()
 
 
-def _forward(lib: ctypes.CDLL, x: Tensor, w: Tensor, b: Tensor, eps: float, save: bool) -> tuple[Tensor, ...]:
+def _forward(
+    lib: ctypes.CDLL, x: Tensor, c: Tensor, w: Tensor, b: Tensor, eps: float, save: bool
+) -> tuple[Tensor, ...]:
     cols = x.shape[-1]
     rows = x.numel() // cols
     y = torch.empty_like(x)
     xhat = torch.empty_like(x) if save else None
     rstd = x.new_empty(rows) if save else None
     with _labelled(FORWARD_EVENT):
-        lib.ln_mish_forward(_ptr(x), _ptr(w), _ptr(b), _ptr(y), _ptr(xhat), _ptr(rstd), rows, cols, eps)
+        lib.ln_mish_forward(*map(_ptr, (x, c, w, b, y, xhat, rstd)), rows, cols, eps)
     return (y, xhat, rstd) if save else (y,)
 
 
-def eager_layer_norm_mish(x: Tensor, w: Tensor, b: Tensor, eps: float) -> Tensor:
+def eager_layer_norm_mish(x: Tensor, w: Tensor, b: Tensor, eps: float, bias: Tensor | None = None) -> Tensor:
+    """The block by its definition: Mish(LayerNorm(x + bias; w, b, eps))."""
     from flatwm.nn.layers import mish
 
-    return mish(F.layer_norm(x, (x.shape[-1],), w, b, eps))
+    return mish(F.layer_norm(x if bias is None else x + bias, (x.shape[-1],), w, b, eps))
 
 
 class _LayerNormMish(torch.autograd.Function):
     @staticmethod
-    def forward(ctx: Any, x: Tensor, w: Tensor, b: Tensor, eps: float) -> Tensor:
+    def forward(ctx: Any, x: Tensor, c: Tensor, w: Tensor, b: Tensor, eps: float) -> Tensor:
         lib = library()
         assert lib is not None
-        y, xhat, rstd = _forward(lib, x, w.contiguous(), b.contiguous(), eps, save=True)
-        ctx.save_for_backward(x, w, b, xhat, rstd)
+        y, xhat, rstd = _forward(lib, x, c.contiguous(), w.contiguous(), b.contiguous(), eps, save=True)
+        ctx.save_for_backward(x, c, w, b, xhat, rstd)
         ctx.eps = eps
         return y
 
     @staticmethod
     def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:
-        x, w, b, xhat, rstd = ctx.saved_tensors
+        x, c, w, b, xhat, rstd = ctx.saved_tensors
         if torch.is_grad_enabled():
             # double backward: differentiate the eager block, built on the saved inputs so that the
             # gradients returned stay functions of them
-            inputs = [t if t.requires_grad else t.detach().requires_grad_() for t in (x, w, b)]
-            out = eager_layer_norm_mish(*inputs, ctx.eps)
+            inputs = [t if t.requires_grad else t.detach().requires_grad_() for t in (x, c, w, b)]
+            out = eager_layer_norm_mish(inputs[0], inputs[2], inputs[3], ctx.eps, inputs[1])
             grads = torch.autograd.grad(out, inputs, grad, create_graph=True)
-            return *(g if need else None for g, need in zip(grads, ctx.needs_input_grad[:3])), None
+            return *(g if need else None for g, need in zip(grads, ctx.needs_input_grad[:4])), None
         lib = library()
         assert lib is not None
         cols = x.shape[-1]
@@ -180,26 +183,43 @@ class _LayerNormMish(torch.autograd.Function):
         grad = grad.contiguous()
         w, b = w.contiguous(), b.contiguous()
         gx = torch.empty_like(x)
-        gw = torch.empty(cols, dtype=x.dtype)
-        gb = torch.empty(cols, dtype=x.dtype)
+        gc, gw, gb = (torch.empty(cols, dtype=x.dtype) for _ in range(3))
         with _labelled(BACKWARD_EVENT):
-            failed = lib.ln_mish_backward(*map(_ptr, (grad, xhat, rstd, w, b, gx, gw, gb)), rows, cols)
+            failed = lib.ln_mish_backward(*map(_ptr, (grad, xhat, rstd, w, b, gx, gw, gb, gc)), rows, cols)
         if failed:
-            raise MemoryError(f"the fused LayerNorm -> Mish backward could not allocate {3 * cols} floats per thread")
-        return gx, gw.to(w.dtype), gb.to(b.dtype), None
+            raise MemoryError(f"the fused LayerNorm -> Mish backward could not allocate {4 * cols} floats per thread")
+        return gx, gc.to(c.dtype), gw.to(w.dtype), gb.to(b.dtype), None
 
 
-def _fusable(*tensors: Tensor) -> bool:
-    return all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors) and tensors[0].is_contiguous()
+_zeros: dict[int, Tensor] = {}
 
 
-def layer_norm_mish(x: Tensor, w: Tensor, b: Tensor, eps: float) -> Tensor:
-    """Mish(LayerNorm(x; w, b, eps)) over the last axis: fused on the CPU in float32, eager otherwise."""
-    # under torch.compile the compiler fuses the eager block itself (a foreign call would break its graph)
-    if not _fusable(x, w, b) or x.numel() == 0 or torch.compiler.is_compiling() or library() is None:
-        return eager_layer_norm_mish(x, w, b, eps)
-    if torch.is_grad_enabled() and (x.requires_grad or w.requires_grad or b.requires_grad):
-        return _LayerNormMish.apply(x, w, b, eps)
+def layer_norm_mish(x: Tensor, w: Tensor, b: Tensor, eps: float, bias: Tensor | None = None) -> Tensor:
+    """Mish(LayerNorm(x + bias; w, b, eps)) over the last axis (``bias``, e.g. the preceding Linear
+    layer's, optional): fused on the CPU in float32, eager otherwise."""
+    if not (fusable(x, w, b, *(() if bias is None else (bias,))) and x.is_contiguous() and x.numel()):
+        return eager_layer_norm_mish(x, w, b, eps, bias)
+    c = bias if bias is not None else _zeros.setdefault(x.shape[-1], torch.zeros(x.shape[-1]))
+    if torch.is_grad_enabled() and (x.requires_grad or w.requires_grad or b.requires_grad or c.requires_grad):
+        return _LayerNormMish.apply(x, c, w, b, eps)
     lib = library()
     assert lib is not None
-    return _forward(lib, x, w.contiguous(), b.contiguous(), eps, save=False)[0]
+    return _forward(lib, x, c.contiguous(), w.contiguous(), b.contiguous(), eps, save=False)[0]
+
+
+def linear_layer_norm_mish(x: Tensor, weight: Tensor, bias: Tensor, w: Tensor, b: Tensor, eps: float) -> Tensor:
+    """Mish(LayerNorm(Linear(x; weight, bias); w, b, eps)), TD-MPC2's hidden block without dropout:
+    where the block is fused, the bias is added in its pass instead of in one of its own."""
+    if fusable(x, weight, bias, w, b):
+        return layer_norm_mish(F.linear(x, weight), w, b, eps, bias)
+    return eager_layer_norm_mish(F.linear(x, weight, bias), w, b, eps)
+
+
+def fusable(*tensors: Tensor) -> bool:
+    """Whether the fused kernel takes these tensors: float32 on the CPU, a kernel built, and not
+    under torch.compile (which fuses the eager block itself; a foreign call would break its graph)."""
+    return (
+        all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors)
+        and not torch.compiler.is_compiling()
+        and library() is not None
+    )

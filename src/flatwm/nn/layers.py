@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from flatwm.nn.cpu_kernels import layer_norm_mish
+from flatwm.nn.cpu_kernels import layer_norm_mish, linear_layer_norm_mish
 
 
 def _mish_parts(x: Tensor) -> tuple[Tensor, Tensor]:
@@ -184,10 +184,12 @@ class NormedLinear(nn.Linear):
         self.dropout = Dropout(dropout) if dropout else None
 
     def forward(self, x: Tensor) -> Tensor:
+        if type(self.act) is Mish and self.dropout is None:  # one fused pass on the CPU (flatwm.nn.cpu_kernels)
+            return linear_layer_norm_mish(x, self.weight, self.bias, self.ln.weight, self.ln.bias, self.ln.eps)
         x = super().forward(x)
         if self.dropout is not None:
             x = self.dropout(x)
-        if type(self.act) is Mish:  # one fused pass on the CPU (flatwm.nn.cpu_kernels)
+        if type(self.act) is Mish:
             return layer_norm_mish(x, self.ln.weight, self.ln.bias, self.ln.eps)
         return self.act(self.ln(x))
 
