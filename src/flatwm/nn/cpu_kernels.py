@@ -197,29 +197,34 @@ _zeros: dict[int, Tensor] = {}
 def layer_norm_mish(x: Tensor, w: Tensor, b: Tensor, eps: float, bias: Tensor | None = None) -> Tensor:
     """Mish(LayerNorm(x + bias; w, b, eps)) over the last axis (``bias``, e.g. the preceding Linear
     layer's, optional): fused on the CPU in float32, eager otherwise."""
-    if not (fusable(x, w, b, *(() if bias is None else (bias,))) and x.is_contiguous() and x.numel()):
+    tensors = (x, w, b) if bias is None else (x, w, b, bias)
+    if not (fusable(*tensors) and x.is_contiguous() and x.numel()):
         return eager_layer_norm_mish(x, w, b, eps, bias)
-    c = bias if bias is not None else _zeros.setdefault(x.shape[-1], torch.zeros(x.shape[-1]))
-    if torch.is_grad_enabled() and (x.requires_grad or w.requires_grad or b.requires_grad or c.requires_grad):
-        return _LayerNormMish.apply(x, c, w, b, eps)
-    lib = library()
-    assert lib is not None
-    return _forward(lib, x, c.contiguous(), w.contiguous(), b.contiguous(), eps, save=False)[0]
+    return _fused(x, bias, w, b, eps)
 
 
 def linear_layer_norm_mish(x: Tensor, weight: Tensor, bias: Tensor, w: Tensor, b: Tensor, eps: float) -> Tensor:
     """Mish(LayerNorm(Linear(x; weight, bias); w, b, eps)), TD-MPC2's hidden block without dropout:
     where the block is fused, the bias is added in its pass instead of in one of its own."""
     if fusable(x, weight, bias, w, b):
-        return layer_norm_mish(F.linear(x, weight), w, b, eps, bias)
+        h = F.linear(x, weight)  # contiguous
+        if h.numel():
+            return _fused(h, bias, w, b, eps)
     return eager_layer_norm_mish(F.linear(x, weight, bias), w, b, eps)
+
+
+def _fused(x: Tensor, bias: Tensor | None, w: Tensor, b: Tensor, eps: float) -> Tensor:
+    c = bias if bias is not None else _zeros.setdefault(x.shape[-1], torch.zeros(x.shape[-1]))
+    if torch.is_grad_enabled() and (x.requires_grad or w.requires_grad or b.requires_grad or c.requires_grad):
+        return _LayerNormMish.apply(x, c, w, b, eps)
+    assert _lib is not None
+    return _forward(_lib, x, c.contiguous(), w.contiguous(), b.contiguous(), eps, save=False)[0]
 
 
 def fusable(*tensors: Tensor) -> bool:
     """Whether the fused kernel takes these tensors: float32 on the CPU, a kernel built, and not
     under torch.compile (which fuses the eager block itself; a foreign call would break its graph)."""
-    return (
-        all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors)
-        and not torch.compiler.is_compiling()
-        and library() is not None
-    )
+    for t in tensors:  # a loop, not all(<generator>): this runs for every layer of every plan
+        if t.dtype is not torch.float32 or t.device.type != "cpu":
+            return False
+    return not torch.compiler.is_compiling() and library() is not None
