@@ -193,3 +193,13 @@ def test_the_profiler_sees_the_fused_calls_and_the_benchmark_counts_them_as_elem
     assert cpu_kernels.FORWARD_EVENT in names and cpu_kernels.BACKWARD_EVENT in names
     assert {cpu_kernels.FORWARD_EVENT, cpu_kernels.BACKWARD_EVENT} <= ELEMENTWISE_OPS
     assert profile["shares"]["elementwise"] > 0.3  # the fused passes are most of this step
+
+
+def test_cpu_autocast_keeps_the_eager_path(kernel: object) -> None:
+    torch.manual_seed(0)
+    layer = NormedLinear(24, 64)
+    x = torch.randn(10, 24)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = layer(x)
+        want = eager_layer_norm_mish(F.linear(x, layer.weight, layer.bias), layer.ln.weight, layer.ln.bias, EPS)
+    assert y.dtype == want.dtype and torch.equal(y, want)

@@ -208,7 +208,7 @@ def linear_layer_norm_mish(x: Tensor, weight: Tensor, bias: Tensor, w: Tensor, b
     where the block is fused, the bias is added in its pass instead of in one of its own."""
     if fusable(x, weight, bias, w, b):
         h = F.linear(x, weight)  # contiguous
-        if h.numel():
+        if h.numel() and h.dtype is torch.float32:  # not under CPU autocast to a lower precision
             return _fused(h, bias, w, b, eps)
     return eager_layer_norm_mish(F.linear(x, weight, bias), w, b, eps)
 
