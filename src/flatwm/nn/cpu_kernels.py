@@ -214,7 +214,7 @@ def linear_layer_norm_mish(x: Tensor, weight: Tensor, bias: Tensor, w: Tensor, b
 
 
 def _fused(x: Tensor, bias: Tensor | None, w: Tensor, b: Tensor, eps: float) -> Tensor:
-    c = bias if bias is not None else _zeros.setdefault(x.shape[-1], torch.zeros(x.shape[-1]))
+    c = bias if bias is not None else _zeros.setdefault(x.shape[-1], torch.zeros(x.shape[-1], dtype=torch.float32))
     if torch.is_grad_enabled() and (x.requires_grad or w.requires_grad or b.requires_grad or c.requires_grad):
         return _LayerNormMish.apply(x, c, w, b, eps)
     assert _lib is not None
