@@ -169,8 +169,7 @@ def collect(
     tmp = path.with_name(path.name + ".tmp")
     torch.save(data, tmp)
     tmp.replace(path)
-    if behaviour != "replay":
-        _Partial(path, {}).remove()
+    partial_path(path).unlink(missing_ok=True)  # the collection is whole now
     return data
 
 
@@ -213,9 +212,6 @@ class _Partial:
         torch.save(state, tmp)
         tmp.replace(self.path)
 
-    def remove(self) -> None:
-        self.path.unlink(missing_ok=True)
-
 
 def partial_path(path: Path) -> Path:
     """Where an unfinished collection of the dataset ``path`` keeps its whole episodes."""
@@ -230,13 +226,13 @@ def _roll(
     random_prob: float,
     env_import: str,
     tick: Any,
-    partial: _Partial | None = None,
+    partial: _Partial,
 ) -> list[dict[str, Tensor]]:
     env = make(task, seed, env_import)
     rng = np.random.default_rng(seed)
     out: list[dict[str, Tensor]] = []
     try:
-        state = partial.load() if partial is not None else None
+        state = partial.load()
         if state is not None:
             out = state["episodes"][:episodes]
             env.set_rng_state(state["env_rng"])
@@ -260,7 +256,7 @@ def _roll(
                 if tick is not None:
                     tick()
             out.append(stack(entries))
-            if partial is not None and len(out) < episodes:
+            if len(out) < episodes:
                 partial.save(out, env, rng)
     finally:
         env.close()

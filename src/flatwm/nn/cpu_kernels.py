@@ -141,6 +141,7 @@ def _forward(
 ) -> tuple[Tensor, ...]:
     cols = x.shape[-1]
     rows = x.numel() // cols
+    c, w, b = c.contiguous(), w.contiguous(), b.contiguous()
     y = torch.empty_like(x)
     xhat = torch.empty_like(x) if save else None
     rstd = x.new_empty(rows) if save else None
@@ -161,7 +162,7 @@ class _LayerNormMish(torch.autograd.Function):
     def forward(ctx: Any, x: Tensor, c: Tensor, w: Tensor, b: Tensor, eps: float) -> Tensor:
         lib = library()
         assert lib is not None
-        y, xhat, rstd = _forward(lib, x, c.contiguous(), w.contiguous(), b.contiguous(), eps, save=True)
+        y, xhat, rstd = _forward(lib, x, c, w, b, eps, save=True)
         ctx.save_for_backward(x, c, w, b, xhat, rstd)
         ctx.eps = eps
         return y
@@ -188,19 +189,17 @@ class _LayerNormMish(torch.autograd.Function):
             failed = lib.ln_mish_backward(*map(_ptr, (grad, xhat, rstd, w, b, gx, gw, gb, gc)), rows, cols)
         if failed:
             raise MemoryError(f"the fused LayerNorm -> Mish backward could not allocate {4 * cols} floats per thread")
-        return gx, gc.to(c.dtype), gw.to(w.dtype), gb.to(b.dtype), None
+        return gx, gc, gw, gb, None
 
 
 _zeros: dict[int, Tensor] = {}
 
 
-def layer_norm_mish(x: Tensor, w: Tensor, b: Tensor, eps: float, bias: Tensor | None = None) -> Tensor:
-    """Mish(LayerNorm(x + bias; w, b, eps)) over the last axis (``bias``, e.g. the preceding Linear
-    layer's, optional): fused on the CPU in float32, eager otherwise."""
-    tensors = (x, w, b) if bias is None else (x, w, b, bias)
-    if not (fusable(*tensors) and x.is_contiguous() and x.numel()):
-        return eager_layer_norm_mish(x, w, b, eps, bias)
-    return _fused(x, bias, w, b, eps)
+def layer_norm_mish(x: Tensor, w: Tensor, b: Tensor, eps: float) -> Tensor:
+    """Mish(LayerNorm(x; w, b, eps)) over the last axis: fused on the CPU in float32, eager otherwise."""
+    if not (fusable(x, w, b) and x.is_contiguous() and x.numel()):
+        return eager_layer_norm_mish(x, w, b, eps)
+    return _fused(x, None, w, b, eps)
 
 
 def linear_layer_norm_mish(x: Tensor, weight: Tensor, bias: Tensor, w: Tensor, b: Tensor, eps: float) -> Tensor:
@@ -218,7 +217,7 @@ def _fused(x: Tensor, bias: Tensor | None, w: Tensor, b: Tensor, eps: float) -> 
     if torch.is_grad_enabled() and (x.requires_grad or w.requires_grad or b.requires_grad or c.requires_grad):
         return _LayerNormMish.apply(x, c, w, b, eps)
     assert _lib is not None
-    return _forward(_lib, x, c.contiguous(), w.contiguous(), b.contiguous(), eps, save=False)[0]
+    return _forward(_lib, x, c, w, b, eps, save=False)[0]
 
 
 def fusable(*tensors: Tensor) -> bool:
