@@ -124,7 +124,7 @@ ELEMENTWISE_OPS = frozenset(
         "_log_softmax_backward_data bernoulli_ native_dropout native_dropout_backward fill_ zero_ "
         "le gt lt ge eq ne logical_and floor frac mse_loss mse_loss_backward binary_cross_entropy_with_logits"
     ).split()
-) | {cpu_kernels.FORWARD_EVENT, cpu_kernels.BACKWARD_EVENT}
+) | {name for pair in cpu_kernels.EVENTS.values() for name in pair}
 
 
 def matmul_peak_gflops(device: torch.device, size: int = 1024, repeats: int = 5) -> float:

@@ -1,4 +1,5 @@
-"""The fused LayerNorm -> Mish CPU kernel against the float64 definitions, and its fallbacks."""
+"""The fused LayerNorm -> Mish and LayerNorm -> SimNorm CPU kernels against the float64
+definitions, and their fallbacks."""
 
 from __future__ import annotations
 
@@ -6,10 +7,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from flatwm.nn import NormedLinear, cpu_kernels
-from flatwm.nn.cpu_kernels import eager_layer_norm_mish, layer_norm_mish
+from flatwm.nn import NormedLinear, SimNorm, cpu_kernels
+from flatwm.nn.cpu_kernels import eager_layer_norm_act, layer_norm_act
 
 EPS = 1e-5
+BLOCKS = [None, 8, 3]  # Mish; SimNorm over groups of 8 (TD-MPC2's), and of another size
 
 
 @pytest.fixture
@@ -20,8 +22,12 @@ def kernel() -> object:
     return lib
 
 
-def _reference(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return F.mish(F.layer_norm(x, (x.shape[-1],), w, b, EPS))
+def _reference(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, dim: int | None = None) -> torch.Tensor:
+    """The block by torch's own ops: F.mish, or F.softmax over consecutive groups of ``dim``."""
+    h = F.layer_norm(x, (x.shape[-1],), w, b, EPS)
+    if dim is None:
+        return F.mish(h)
+    return F.softmax(h.unflatten(-1, (-1, dim)), dim=-1).flatten(-2)
 
 
 def _inputs(shape: tuple[int, ...], gain: float, seed: int) -> tuple[torch.Tensor, ...]:
@@ -32,17 +38,19 @@ def _inputs(shape: tuple[int, ...], gain: float, seed: int) -> tuple[torch.Tenso
     return x, w, b
 
 
+@pytest.mark.parametrize("dim", BLOCKS)
 @pytest.mark.parametrize("gain", [0.5, 30.0])  # 30: pre-activations past both clamps (-87 and 20)
-def test_values_and_gradients_equal_the_float64_definition(kernel: object, gain: float) -> None:
-    x, w, b = (t.requires_grad_() for t in _inputs((3, 40, 384), gain, seed=1))
-    grad = torch.randn(3, 40, 384, generator=torch.Generator().manual_seed(2))
-    y = layer_norm_mish(x, w, b, EPS)
-    assert y.grad_fn is not None and "LayerNormMish" in type(y.grad_fn).__name__  # the fused path ran
+def test_values_and_gradients_equal_the_float64_definition(kernel: object, gain: float, dim: int | None) -> None:
+    cols = 384 if dim is None else 24 * dim
+    x, w, b = (t.requires_grad_() for t in _inputs((3, 40, cols), gain, seed=1))
+    grad = torch.randn(3, 40, cols, generator=torch.Generator().manual_seed(2))
+    y = layer_norm_act(x, w, b, EPS, dim)
+    assert y.grad_fn is not None and "LayerNormAct" in type(y.grad_fn).__name__  # the fused path ran
     got = (y, *torch.autograd.grad(y, (x, w, b), grad))
     xd, wd, bd = (t.detach().double().requires_grad_() for t in (x, w, b))
-    yd = _reference(xd, wd, bd)
+    yd = _reference(xd, wd, bd, dim)
     want = (yd, *torch.autograd.grad(yd, (xd, wd, bd), grad.double()))
-    ye = eager_layer_norm_mish(x, w, b, EPS)  # float32 eager: the rounding a float32 path is allowed
+    ye = eager_layer_norm_act(x, w, b, EPS, dim)  # float32 eager: the rounding a float32 path is allowed
     eager = (ye, *torch.autograd.grad(ye, (x, w, b), grad))
     for name, a, ref, e in zip(("y", "dx", "dw", "db"), got, want, eager):
         scale = ref.abs().max().item()
@@ -55,52 +63,82 @@ def test_saturated_tails(kernel: object) -> None:
     """Far right Mish is the identity, far left it vanishes: both must come out so, not overflow."""
     x = torch.tensor([[-1.0, 1.0] * 8])  # normalises to -+0.999995; the weights then place it
     w = torch.tensor([300.0, 300.0] * 8)
-    y = layer_norm_mish(x, w, torch.zeros(16), EPS)
+    y = layer_norm_act(x, w, torch.zeros(16), EPS)
     want = _reference(x.double(), w.double(), torch.zeros(16, dtype=torch.float64))
     assert torch.isfinite(y).all()
     assert (y[0, 1::2].double() - want[0, 1::2]).abs().max().item() < 1e-4  # ~ 300, 1 ulp is 3e-5
     assert y[0, ::2].abs().max().item() < 1e-30  # the true value, -300 e^-300, is 0 in float32
 
 
-def test_second_derivatives_through_the_fused_block(kernel: object) -> None:
-    x, w, b = _inputs((64, 384), 0.5, seed=3)
-    v = torch.randn(64, 384, generator=torch.Generator().manual_seed(4))
+@pytest.mark.parametrize("dim", BLOCKS)
+def test_second_derivatives_through_the_fused_block(kernel: object, dim: int | None) -> None:
+    cols = 384 if dim is None else 24 * dim
+    x, w, b = _inputs((64, cols), 0.5, seed=3)
+    v = torch.randn(64, cols, generator=torch.Generator().manual_seed(4))
 
     def hvp(fn, xx: torch.Tensor, ww: torch.Tensor, bb: torch.Tensor) -> torch.Tensor:
         xx = xx.clone().requires_grad_()
-        (g,) = torch.autograd.grad(fn(xx, ww, bb, EPS).pow(2).sum(), xx, create_graph=True)
+        (g,) = torch.autograd.grad(fn(xx, ww, bb).pow(2).sum(), xx, create_graph=True)
         return torch.autograd.grad(g, xx, v.to(xx.dtype))[0]
 
-    got = hvp(layer_norm_mish, x, w, b)
-    want = hvp(lambda a, c, d, e: _reference(a, c, d), x.double(), w.double(), b.double())
-    eager = hvp(eager_layer_norm_mish, x, w, b)
+    got = hvp(lambda a, c, d: layer_norm_act(a, c, d, EPS, dim), x, w, b)
+    want = hvp(lambda a, c, d: _reference(a, c, d, dim), x.double(), w.double(), b.double())
+    eager = hvp(lambda a, c, d: eager_layer_norm_act(a, c, d, EPS, dim), x, w, b)
     scale = want.abs().max().item()
     err, eager_err = ((t.double() - want).abs().max().item() / scale for t in (got, eager))
     assert err < max(4 * eager_err, 1e-5), (err, eager_err)
     # and with respect to the weights, as SAM's term mode and the Hessian diagnostics need
     ww = w.clone().requires_grad_()
-    (gw,) = torch.autograd.grad(layer_norm_mish(x, ww, b, EPS).sum(), ww, create_graph=True)
+    (gw,) = torch.autograd.grad(layer_norm_act(x, ww, b, EPS, dim).pow(2).sum(), ww, create_graph=True)
     assert gw.requires_grad
 
 
 def test_nan_passes_through(kernel: object) -> None:
     x, w, b = _inputs((4, 32), 0.5, seed=5)
     x[1, 3] = float("nan")
-    y = layer_norm_mish(x, w, b, EPS)
-    assert torch.isnan(y[1]).all() and torch.isfinite(y[[0, 2, 3]]).all()
+    for dim in BLOCKS[:2]:
+        y = layer_norm_act(x, w, b, EPS, dim)
+        assert torch.isnan(y[1]).all() and torch.isfinite(y[[0, 2, 3]]).all(), dim
+    # a NaN scale in one column: Mish makes that column NaN, SimNorm its whole group, as torch does
+    w[10] = float("nan")
+    x[1, 3] = 0.0
+    mish_nan = torch.isnan(layer_norm_act(x, w, b, EPS))
+    assert mish_nan[:, 10].all() and mish_nan.sum() == 4
+    simnorm = layer_norm_act(x, w, b, EPS, 8)
+    assert torch.equal(torch.isnan(simnorm), torch.isnan(_reference(x, w, b, 8)))
+    assert torch.isnan(simnorm[:, 8:16]).all() and torch.isfinite(simnorm[:, :8]).all()
 
 
-def test_normed_linear_takes_the_fused_path_and_keeps_its_keys(kernel: object) -> None:
+def test_simnorm_groups_far_apart_and_saturated(kernel: object) -> None:
+    """Each group is shifted by its own maximum: a group 1000 below another is no less exact, and
+    a group with one dominant entry is one-hot, not NaN."""
+    x = torch.zeros(2, 16)
+    x[0, :8] = torch.linspace(-1, 1, 8)
+    x[0, 8:] = torch.linspace(-1, 1, 8)
+    w = torch.cat([torch.full((8,), 1.0), torch.full((8,), 300.0)])
+    b = torch.cat([torch.full((8,), 1000.0), torch.full((8,), -1000.0)])
+    y = layer_norm_act(x, w, b, EPS, 8)
+    want = _reference(x.double(), w.double(), b.double(), 8)
+    eager_err = (eager_layer_norm_act(x, w, b, EPS, 8).double() - want).abs().max().item()
+    assert torch.isfinite(y).all()
+    assert (y.double() - want).abs().max().item() <= max(2 * eager_err, 1e-7)  # h ~ 1000: its float32 ulp is 6e-5
+    assert y[0, 15].item() == pytest.approx(1.0) and y[0, 8:15].abs().max().item() < 1e-30
+
+
+@pytest.mark.parametrize("dim", BLOCKS[:2])
+def test_normed_linear_takes_the_fused_path_and_keeps_its_keys(kernel: object, dim: int | None) -> None:
     torch.manual_seed(0)
-    layer = NormedLinear(24, 384)
+    act = None if dim is None else SimNorm(dim)
+    layer = NormedLinear(24, 384, act=act)
     assert sorted(layer.state_dict()) == ["bias", "ln.bias", "ln.weight", "weight"]
     x = torch.randn(50, 24)
     fused = layer(x)
-    assert fused.grad_fn is not None and "LayerNormMish" in type(fused.grad_fn).__name__
+    assert fused.grad_fn is not None and "LayerNormAct" in type(fused.grad_fn).__name__
     want = _reference(
         F.linear(x.double(), layer.weight.double(), layer.bias.double()),
         layer.ln.weight.double(),
         layer.ln.bias.double(),
+        dim,
     )
     assert (fused.double() - want).abs().max().item() < 1e-5
     with torch.no_grad():
@@ -109,11 +147,11 @@ def test_normed_linear_takes_the_fused_path_and_keeps_its_keys(kernel: object) -
     grad = torch.randn(50, 384, generator=torch.Generator().manual_seed(11))
     x.requires_grad_()
     got = torch.autograd.grad(layer(x), [x, *layer.parameters()], grad)
-    ref = NormedLinear(24, 384).double()
+    ref = NormedLinear(24, 384, act=act).double()
     ref.load_state_dict(layer.state_dict())
     xd = x.detach().double().requires_grad_()
     want = torch.autograd.grad(
-        _reference(F.linear(xd, ref.weight, ref.bias), ref.ln.weight, ref.ln.bias),
+        _reference(F.linear(xd, ref.weight, ref.bias), ref.ln.weight, ref.ln.bias, dim),
         [xd, *ref.parameters()],
         grad.double(),
     )
@@ -121,14 +159,19 @@ def test_normed_linear_takes_the_fused_path_and_keeps_its_keys(kernel: object) -
         assert (a.double() - r).abs().max().item() <= 1e-5 * r.abs().max().item() + 1e-7
 
 
+def test_normed_linear_refuses_simnorm_groups_that_do_not_divide_it() -> None:
+    with pytest.raises(ValueError, match="groups of 8 do not divide the feature size 20"):
+        NormedLinear(4, 20, act=SimNorm(8))
+
+
 def test_float64_and_non_contiguous_inputs_keep_the_eager_path() -> None:
     x, w, b = _inputs((8, 32), 0.5, seed=6)
     assert torch.equal(
-        layer_norm_mish(x.double(), w.double(), b.double(), EPS),
-        eager_layer_norm_mish(x.double(), w.double(), b.double(), EPS),
+        layer_norm_act(x.double(), w.double(), b.double(), EPS),
+        eager_layer_norm_act(x.double(), w.double(), b.double(), EPS),
     )
     xt = torch.randn(32, 8).t()
-    assert torch.equal(layer_norm_mish(xt, w, b, EPS), eager_layer_norm_mish(xt, w, b, EPS))
+    assert torch.equal(layer_norm_act(xt, w, b, EPS), eager_layer_norm_act(xt, w, b, EPS))
 
 
 def test_disabled_or_unbuildable_falls_back_with_one_warning(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
@@ -137,7 +180,7 @@ def test_disabled_or_unbuildable_falls_back_with_one_warning(monkeypatch: pytest
     monkeypatch.setattr(cpu_kernels, "_lib", None)
     monkeypatch.setenv("FLATWM_CPU_KERNELS", "0")
     assert cpu_kernels.library() is None
-    assert torch.equal(layer_norm_mish(x, w, b, EPS), eager_layer_norm_mish(x, w, b, EPS))
+    assert torch.equal(layer_norm_act(x, w, b, EPS), eager_layer_norm_act(x, w, b, EPS))
 
     monkeypatch.setattr(cpu_kernels, "_tried", False)
     monkeypatch.delenv("FLATWM_CPU_KERNELS")
@@ -145,7 +188,7 @@ def test_disabled_or_unbuildable_falls_back_with_one_warning(monkeypatch: pytest
     monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
     with pytest.warns(UserWarning, match="no-such-compiler"):
         assert cpu_kernels.library() is None
-    assert torch.equal(layer_norm_mish(x, w, b, EPS), eager_layer_norm_mish(x, w, b, EPS))
+    assert torch.equal(layer_norm_act(x, w, b, EPS), eager_layer_norm_act(x, w, b, EPS))
     assert not list((tmp_path / "kernels").glob("*.so"))
 
 
@@ -158,7 +201,8 @@ def test_the_build_is_cached_by_source_flags_and_cpu(kernel: object, monkeypatch
     assert cpu_kernels._build() != first
 
 
-def test_threads_split_rows_and_sum_in_a_fixed_order(kernel: object) -> None:
+@pytest.mark.parametrize("dim", BLOCKS[:2])
+def test_threads_split_rows_and_sum_in_a_fixed_order(kernel: object, dim: int | None) -> None:
     """Rows go to torch's own OpenMP threads; the weight gradients are summed in thread order, so
     a thread count gives the same bits every time, and other counts differ by rounding only."""
     x, w, b = (t.requires_grad_() for t in _inputs((256, 384), 0.5, seed=8))
@@ -167,7 +211,7 @@ def test_threads_split_rows_and_sum_in_a_fixed_order(kernel: object) -> None:
 
     def run(threads: int) -> tuple[torch.Tensor, ...]:
         torch.set_num_threads(threads)
-        y = layer_norm_mish(x, w, b, EPS)
+        y = layer_norm_act(x, w, b, EPS, dim)
         return (y.detach(), *torch.autograd.grad(y, (x, w, b), grad))
 
     try:
@@ -180,18 +224,21 @@ def test_threads_split_rows_and_sum_in_a_fixed_order(kernel: object) -> None:
         torch.testing.assert_close(a, c, rtol=1e-5, atol=1e-5)
 
 
-def test_the_profiler_sees_the_fused_calls_and_the_benchmark_counts_them_as_elementwise(kernel: object) -> None:
+@pytest.mark.parametrize("dim", BLOCKS[:2])
+def test_the_profiler_sees_the_fused_calls_and_the_benchmark_counts_them_as_elementwise(
+    kernel: object, dim: int | None
+) -> None:
     from flatwm.bench import ELEMENTWISE_OPS, profile_case
 
     x, w, b = (t.requires_grad_() for t in _inputs((512, 384), 0.5, seed=10))
 
     def step() -> None:
-        layer_norm_mish(x, w, b, EPS).sum().backward()
+        layer_norm_act(x, w, b, EPS, dim).sum().backward()
 
     profile = profile_case(step, torch.device("cpu"), peak_gflops=1.0, calls=2)
     names = [name for name, _ in profile["top_ops"]]
-    assert cpu_kernels.FORWARD_EVENT in names and cpu_kernels.BACKWARD_EVENT in names
-    assert {cpu_kernels.FORWARD_EVENT, cpu_kernels.BACKWARD_EVENT} <= ELEMENTWISE_OPS
+    events = cpu_kernels.EVENTS["mish" if dim is None else "simnorm"]
+    assert set(events) <= set(names) and set(events) <= ELEMENTWISE_OPS
     assert profile["shares"]["elementwise"] > 0.3  # the fused passes are most of this step
 
 
@@ -201,5 +248,5 @@ def test_cpu_autocast_keeps_the_eager_path(kernel: object) -> None:
     x = torch.randn(10, 24)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         y = layer(x)
-        want = eager_layer_norm_mish(F.linear(x, layer.weight, layer.bias), layer.ln.weight, layer.ln.bias, EPS)
+        want = eager_layer_norm_act(F.linear(x, layer.weight, layer.bias), layer.ln.weight, layer.ln.bias, EPS)
     assert y.dtype == want.dtype and torch.equal(y, want)

@@ -1,9 +1,10 @@
-/* flatwm's fused CPU kernel: LayerNorm over the last axis followed by Mish, forward and backward,
- * one pass over each row (see cpu_kernels.py for why and how it is built and checked).
+/* flatwm's fused CPU kernels: LayerNorm over the last axis followed by Mish (TD-MPC2's hidden
+ * blocks) or by SimNorm (its latent blocks), forward and backward, one pass over each row (see
+ * cpu_kernels.py for why and how they are built and checked).
  *
  * Mish(h) = h t with t = tanh(softplus(h)) = n / (n + 2), n = e (e + 2), e = exp(h): one
  * exponential. e is taken at h clamped to [-87, 20]: above 20, t is 1 in float32; below -87, h t
- * is below float32's smallest normal. A NaN passes through the clamp (both tests are false).
+ * is below float32's smallest normal. The clamp turns a NaN into -87; y = h t is NaN through h.
  *
  * No -ffast-math: the row sums are vectorised through explicit simd reductions, and NaN and
  * infinity keep their IEEE meaning, so a diverging run still shows NaN downstream.
@@ -22,9 +23,14 @@
 
 /* exp(x) for x in [-87, 20]: 2^k p(r), k = round(x / ln 2), r = x - k ln 2 (ln 2 split in two
  * for exact reduction), p a degree-7 polynomial for exp on [-ln2/2, ln2/2]; within 2 ulp.
- * Written without branches or calls so that the loops around it vectorise. */
+ * k is rounded by adding and subtracting 1.5 * 2^23, which also leaves k in the low bits of the
+ * sum's representation: two additions where a rounding, a conversion and an integer add took
+ * four instructions. Written without branches or calls so that the loops around it vectorise. */
 static inline float exp_reduced(float x) {
-    float k = __builtin_rintf(x * 1.44269504088896341f);
+    float shifted = x * 1.44269504088896341f + 12582912.f;
+    float k = shifted - 12582912.f;
+    int32_t kbits;
+    memcpy(&kbits, &shifted, sizeof kbits);
     float r = x - k * 0.693145751953125f;
     r = r - k * 1.42860676533018704e-06f;
     float p = 1.9875691500e-4f;
@@ -34,43 +40,54 @@ static inline float exp_reduced(float x) {
     p = p * r + 1.6666665459e-1f;
     p = p * r + 5.0000001201e-1f;
     p = p * r * r + r + 1.0f;
-    int32_t bits = ((int32_t)k + 127) << 23;
+    int32_t bits = (kbits - 0x4B400000 + 127) << 23;
     float scale;
     memcpy(&scale, &bits, sizeof scale);
     return p * scale;
 }
 
-static inline float clamp_exp_arg(float h) { return h > 20.f ? 20.f : (h < -87.f ? -87.f : h); }
+/* h clamped to [-87, 20] by one max and one min (a NaN becomes -87: the callers' results stay
+ * NaN through the factor h itself, or through the group flag of the SimNorm block). */
+static inline float clamp_exp_arg(float h) {
+    h = h > -87.f ? h : -87.f;
+    return h < 20.f ? h : 20.f;
+}
 
-/* y = Mish(LayerNorm(x + c) w + b) for each of `rows` rows of `cols` (c: the preceding Linear
- * layer's bias, added here rather than in a pass of its own). When xhat is not NULL the
- * normalised rows and 1 / std are stored for the backward. */
-void ln_mish_forward(const float* x, const float* c, const float* w, const float* b, float* y, float* xhat,
+/* The mean of a row of x + c (c: the preceding Linear layer's bias, added here rather than in a
+ * pass of its own) and 1 / its standard deviation. */
+static inline void row_stats(const float* xr, const float* c, int64_t cols, float eps, float* mean, float* rstd) {
+    float s = 0.f;
+#pragma omp simd reduction(+ : s)
+    for (int64_t j = 0; j < cols; ++j) s += xr[j] + c[j];
+    float m = s / (float)cols;
+    float v = 0.f;
+#pragma omp simd reduction(+ : v)
+    for (int64_t j = 0; j < cols; ++j) {
+        float d = xr[j] + c[j] - m;
+        v += d * d;
+    }
+    *mean = m;
+    *rstd = 1.0f / sqrtf(v / (float)cols + eps);
+}
+
+/* y = Mish(LayerNorm(x + c) w + b) for each of `rows` rows of `cols`. When mean is not NULL the
+ * rows' means and 1 / std are stored for the backward, which recomputes the normalised rows from
+ * x with the same operations (bit for bit what the forward used): the forward writes y alone. */
+void ln_mish_forward(const float* x, const float* c, const float* w, const float* b, float* y, float* mean,
                      float* rstd, int64_t rows, int64_t cols, float eps) {
 #pragma omp parallel for schedule(static) if (rows * cols >= PARALLEL_MIN)
     for (int64_t i = 0; i < rows; ++i) {
         const float* xr = x + i * cols;
         float* yr = y + i * cols;
-        float s = 0.f;
-#pragma omp simd reduction(+ : s)
-        for (int64_t j = 0; j < cols; ++j) s += xr[j] + c[j];
-        float mean = s / (float)cols;
-        float v = 0.f;
-#pragma omp simd reduction(+ : v)
-        for (int64_t j = 0; j < cols; ++j) {
-            float d = xr[j] + c[j] - mean;
-            v += d * d;
-        }
-        float rs = 1.0f / sqrtf(v / (float)cols + eps);
-        if (xhat) {
-            float* hr = xhat + i * cols;
+        float m, rs;
+        row_stats(xr, c, cols, eps, &m, &rs);
+        if (mean) {
+            mean[i] = m;
             rstd[i] = rs;
-#pragma omp simd
-            for (int64_t j = 0; j < cols; ++j) hr[j] = (xr[j] + c[j] - mean) * rs;
         }
 #pragma omp simd
         for (int64_t j = 0; j < cols; ++j) {
-            float h = (xr[j] + c[j] - mean) * rs * w[j] + b[j];
+            float h = (xr[j] + c[j] - m) * rs * w[j] + b[j];
             float e = exp_reduced(clamp_exp_arg(h));
             float n = e * (e + 2.f);
             yr[j] = h * (n / (n + 2.f));
@@ -78,75 +95,192 @@ void ln_mish_forward(const float* x, const float* c, const float* w, const float
     }
 }
 
-/* Given dL/dy, dL/dx for each row, and dL/dw, dL/db, dL/dc summed over the rows into gw, gb, gc
- * (dL/dc is the sum of the rows of dL/dx: c is added to every row). Mish'(h) =
- * t + h sigmoid(h) (1 - t^2); the LayerNorm backward is rstd (g - mean(g) - xhat mean(g xhat))
- * with g = dL/dxhat = dL/dh w. Each thread sums its rows' dL/dw, dL/db into a slice of its own,
- * added up afterwards in thread order: the same threads give the same sums, bit for bit.
- * Returns 0, or -1 if its scratch memory was refused. */
-int ln_mish_backward(const float* gy, const float* xhat, const float* rstd, const float* w, const float* b,
-                     float* gx, float* gw, float* gb, float* gc, int64_t rows, int64_t cols) {
-    int parallel = rows * cols >= PARALLEL_MIN;
-    int slots = 1;
-#ifdef _OPENMP
-    if (parallel) slots = omp_get_max_threads();
-#endif
-    /* per thread: one row of dL/dxhat, then its dL/dw, dL/db and dL/dc sums */
-    float* scratch = calloc((size_t)slots * 4 * (size_t)cols, sizeof(float));
-    if (scratch == NULL) return -1;
-#pragma omp parallel num_threads(slots) if (parallel)
-    {
-        int me = 0;
-#ifdef _OPENMP
-        me = omp_get_thread_num();
-#endif
-        float* g = scratch + (size_t)me * 4 * (size_t)cols;
-        float* tgw = g + cols;
-        float* tgb = g + 2 * cols;
-        float* tgc = g + 3 * cols;
-#pragma omp for schedule(static)
-        for (int64_t i = 0; i < rows; ++i) {
-            const float* gyr = gy + i * cols;
-            const float* hr = xhat + i * cols;
-            float* gxr = gx + i * cols;
-            float sg = 0.f, sgx = 0.f;
-#pragma omp simd reduction(+ : sg, sgx)
-            for (int64_t j = 0; j < cols; ++j) {
-                float h = hr[j] * w[j] + b[j];
-                float e = exp_reduced(clamp_exp_arg(h));
-                float n = e * (e + 2.f);
-                float t = n / (n + 2.f);
-                float sig = e / (e + 1.f);
-                float gh = gyr[j] * (t + h * sig * (1.f - t * t));
-                tgw[j] += gh * hr[j];
-                tgb[j] += gh;
-                float gj = gh * w[j];
-                g[j] = gj;
-                sg += gj;
-                sgx += gj * hr[j];
-            }
-            float mg = sg / (float)cols, mgx = sgx / (float)cols, rs = rstd[i];
-#pragma omp simd
-            for (int64_t j = 0; j < cols; ++j) {
-                float gj = rs * (g[j] - mg - hr[j] * mgx);
-                gxr[j] = gj;
-                tgc[j] += gj;
-            }
+/* A softmax over each group of `dim` consecutive entries of the row y, in place, shifted by the
+ * group's maximum as torch's softmax is. A NaN or an infinity in a group makes the whole group
+ * NaN (through z, the sum of h * 0). */
+static inline void group_softmax(float* yr, int64_t cols, int64_t dim) {
+    for (int64_t g = 0; g < cols; g += dim) {
+        float* hg = yr + g;
+        float top = hg[0];
+        for (int64_t k = 1; k < dim; ++k) top = hg[k] > top ? hg[k] : top;
+        float s = 0.f, z = 0.f;
+        for (int64_t k = 0; k < dim; ++k) {
+            float d = hg[k] - top;
+            z += hg[k] * 0.f;
+            float e = exp_reduced(d > -87.f ? d : -87.f);
+            hg[k] = e;
+            s += e;
         }
+        float inv = 1.f / (s + z);
+        for (int64_t k = 0; k < dim; ++k) hg[k] *= inv;
     }
+}
+
+/* y = SimNorm(LayerNorm(x + c) w + b), SimNorm a softmax over each group of `dim` consecutive
+ * features (group_softmax). Statistics saved as in ln_mish_forward. */
+void ln_simnorm_forward(const float* x, const float* c, const float* w, const float* b, float* y, float* mean,
+                        float* rstd, int64_t rows, int64_t cols, int64_t dim, float eps) {
+#pragma omp parallel for schedule(static) if (rows * cols >= PARALLEL_MIN)
+    for (int64_t i = 0; i < rows; ++i) {
+        const float* xr = x + i * cols;
+        float* yr = y + i * cols;
+        float m, rs;
+        row_stats(xr, c, cols, eps, &m, &rs);
+        if (mean) {
+            mean[i] = m;
+            rstd[i] = rs;
+        }
+#pragma omp simd
+        for (int64_t j = 0; j < cols; ++j) yr[j] = (xr[j] + c[j] - m) * rs * w[j] + b[j];
+        /* with the group size a constant the compiler unrolls and vectorises the groups: 8 is
+         * TD-MPC2's, and 4x faster so */
+        if (dim == 8)
+            group_softmax(yr, cols, 8);
+        else
+            group_softmax(yr, cols, dim);
+    }
+}
+
+/* Per-thread scratch of the backward passes: a normalised row, a row of dL/dh, and the thread's
+ * sums of dL/dw, dL/db and dL/dc (dL/dc is the sum of the rows of dL/dx: c is added to every
+ * row). Each thread sums its rows into a slice of its own, added up afterwards in thread order:
+ * the same threads give the same sums, bit for bit. */
+enum { XHAT, GH, GW, GB, GC, SLICES };
+
+static inline void normalised_row(const float* xr, const float* c, float m, float rs, float* xh, int64_t cols) {
+#pragma omp simd
+    for (int64_t j = 0; j < cols; ++j) xh[j] = (xr[j] + c[j] - m) * rs;
+}
+
+/* The LayerNorm backward of one row given gh = dL/dh, h = xhat w + b: dL/dx = rstd (g - mean(g) -
+ * xhat mean(g xhat)) with g = gh w, written to gxr; dL/dw, dL/db, dL/dc added to the thread's sums. */
+static inline void layer_norm_backward_row(float* t, const float* w, float rs, float* gxr, int64_t cols) {
+    const float* xh = t + XHAT * cols;
+    float* gh = t + GH * cols;
+    float* tgw = t + GW * cols;
+    float* tgb = t + GB * cols;
+    float* tgc = t + GC * cols;
+    float sg = 0.f, sgx = 0.f;
+#pragma omp simd reduction(+ : sg, sgx)
+    for (int64_t j = 0; j < cols; ++j) {
+        tgw[j] += gh[j] * xh[j];
+        tgb[j] += gh[j];
+        float gj = gh[j] * w[j];
+        gh[j] = gj;
+        sg += gj;
+        sgx += gj * xh[j];
+    }
+    float mg = sg / (float)cols, mgx = sgx / (float)cols;
+#pragma omp simd
+    for (int64_t j = 0; j < cols; ++j) {
+        float gj = rs * (gh[j] - mg - xh[j] * mgx);
+        gxr[j] = gj;
+        tgc[j] += gj;
+    }
+}
+
+static float* backward_scratch(int64_t rows, int64_t cols, int* slots) {
+    (void)rows; /* unused without OpenMP: one slot whatever the size */
+    *slots = 1;
+#ifdef _OPENMP
+    if (rows * cols >= PARALLEL_MIN) *slots = omp_get_max_threads();
+#endif
+    return calloc((size_t)*slots * SLICES * (size_t)cols, sizeof(float));
+}
+
+static void sum_slots(const float* scratch, int slots, float* gw, float* gb, float* gc, int64_t cols) {
     for (int64_t j = 0; j < cols; ++j) {
         gw[j] = 0.f;
         gb[j] = 0.f;
         gc[j] = 0.f;
     }
     for (int s = 0; s < slots; ++s) {
-        const float* part = scratch + (size_t)s * 4 * (size_t)cols;
+        const float* part = scratch + (size_t)s * SLICES * (size_t)cols;
         for (int64_t j = 0; j < cols; ++j) {
-            gw[j] += part[cols + j];
-            gb[j] += part[2 * cols + j];
-            gc[j] += part[3 * cols + j];
+            gw[j] += part[GW * cols + j];
+            gb[j] += part[GB * cols + j];
+            gc[j] += part[GC * cols + j];
         }
     }
+}
+
+static inline int thread_slot(void) {
+#ifdef _OPENMP
+    return omp_get_thread_num();
+#else
+    return 0;
+#endif
+}
+
+/* Given dL/dy, dL/dx for each row, and dL/dw, dL/db, dL/dc summed over the rows into gw, gb, gc.
+ * Mish'(h) = t + h sigmoid(h) (1 - t^2). Returns 0, or -1 if its scratch memory was refused. */
+int ln_mish_backward(const float* gy, const float* x, const float* c, const float* mean, const float* rstd,
+                     const float* w, const float* b, float* gx, float* gw, float* gb, float* gc, int64_t rows,
+                     int64_t cols) {
+    int slots;
+    float* scratch = backward_scratch(rows, cols, &slots);
+    if (scratch == NULL) return -1;
+#pragma omp parallel num_threads(slots) if (slots > 1)
+    {
+        float* t = scratch + (size_t)thread_slot() * SLICES * (size_t)cols;
+        float* xh = t + XHAT * cols;
+        float* gh = t + GH * cols;
+#pragma omp for schedule(static)
+        for (int64_t i = 0; i < rows; ++i) {
+            const float* gyr = gy + i * cols;
+            normalised_row(x + i * cols, c, mean[i], rstd[i], xh, cols);
+#pragma omp simd
+            for (int64_t j = 0; j < cols; ++j) {
+                float h = xh[j] * w[j] + b[j];
+                float e = exp_reduced(clamp_exp_arg(h));
+                float n = e * (e + 2.f);
+                float tt = n / (n + 2.f);
+                float sig = e / (e + 1.f);
+                gh[j] = gyr[j] * (tt + h * sig * (1.f - tt * tt));
+            }
+            layer_norm_backward_row(t, w, rstd[i], gx + i * cols, cols);
+        }
+    }
+    sum_slots(scratch, slots, gw, gb, gc, cols);
+    free(scratch);
+    return 0;
+}
+
+/* dL/dh = y (dL/dy - sum over the group of dL/dy y), the softmax's backward from its output. */
+static inline void group_softmax_backward(const float* gyr, const float* yr, float* gh, int64_t cols, int64_t dim) {
+    for (int64_t g = 0; g < cols; g += dim) {
+        float dot = 0.f;
+        for (int64_t k = g; k < g + dim; ++k) dot += gyr[k] * yr[k];
+        for (int64_t k = g; k < g + dim; ++k) gh[k] = yr[k] * (gyr[k] - dot);
+    }
+}
+
+/* The SimNorm block's backward from its output y: dL/dh = y (dL/dy - sum over the group of
+ * dL/dy y), then the LayerNorm backward. Returns 0, or -1 if its scratch memory was refused. */
+int ln_simnorm_backward(const float* gy, const float* y, const float* x, const float* c, const float* mean,
+                        const float* rstd, const float* w, float* gx, float* gw, float* gb, float* gc, int64_t rows,
+                        int64_t cols, int64_t dim) {
+    int slots;
+    float* scratch = backward_scratch(rows, cols, &slots);
+    if (scratch == NULL) return -1;
+#pragma omp parallel num_threads(slots) if (slots > 1)
+    {
+        float* t = scratch + (size_t)thread_slot() * SLICES * (size_t)cols;
+        float* xh = t + XHAT * cols;
+        float* gh = t + GH * cols;
+#pragma omp for schedule(static)
+        for (int64_t i = 0; i < rows; ++i) {
+            const float* gyr = gy + i * cols;
+            const float* yr = y + i * cols;
+            normalised_row(x + i * cols, c, mean[i], rstd[i], xh, cols);
+            if (dim == 8)  /* a constant group size, as in the forward */
+                group_softmax_backward(gyr, yr, gh, cols, 8);
+            else
+                group_softmax_backward(gyr, yr, gh, cols, dim);
+            layer_norm_backward_row(t, w, rstd[i], gx + i * cols, cols);
+        }
+    }
+    sum_slots(scratch, slots, gw, gb, gc, cols);
     free(scratch);
     return 0;
 }

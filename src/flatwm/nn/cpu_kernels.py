@@ -1,11 +1,14 @@
-"""The fused CPU kernel behind TD-MPC2's LayerNorm -> Mish blocks, and how it is built.
+"""The fused CPU kernels behind TD-MPC2's LayerNorm -> Mish and LayerNorm -> SimNorm blocks, and
+how they are built.
 
 Eager PyTorch evaluates LayerNorm -> Mish as about seven passes over the activations (the
 layer norm, then the one-exponential Mish of :mod:`flatwm.nn.layers`), and the backward as about
-six: at model size 1 they cost more than the matrix products around them. ``cpu_kernels.c`` does
-each direction in one pass per row, vectorised by the compiler.
+six: at model size 1 they cost more than the matrix products around them. LayerNorm -> SimNorm
+adds a strided softmax and its copies. ``cpu_kernels.c`` does each block, each direction, in one
+pass per row, vectorised by the compiler. The forward keeps each row's mean and 1 / std, and the
+backward recomputes the normalised rows from the block's input: no normalised copy is stored.
 
-It is an option, never a requirement. The C file is compiled on first use with the system's C
+They are an option, never a requirement. The C file is compiled on first use with the system's C
 compiler (``$CC`` or ``cc``) into ``$FLATWM_CACHE`` (default ``~/.cache/flatwm``), keyed by the
 source, the flags and the CPU, in under a second. Where no compiler works, or with
 ``FLATWM_CPU_KERNELS=0``, the eager formulation runs instead, with one warning. It is used for
@@ -38,9 +41,9 @@ _FLAGS = ["-O3", "-march=native", "-fopenmp-simd", "-fno-math-errno", "-fno-trap
 _P = ctypes.c_void_p
 _I = ctypes.c_int64
 
-# the profiler's names for the two calls (flatwm.bench counts them as elementwise work)
-FORWARD_EVENT = "flatwm::layer_norm_mish"
-BACKWARD_EVENT = "flatwm::layer_norm_mish_backward"
+# the profiler's names for the calls, forward and backward of each block (flatwm.bench counts
+# them as elementwise work)
+EVENTS = {act: (f"flatwm::layer_norm_{act}", f"flatwm::layer_norm_{act}_backward") for act in ("mish", "simnorm")}
 
 _lib: ctypes.CDLL | None = None
 _tried = False
@@ -118,10 +121,14 @@ def library() -> ctypes.CDLL | None:
     except (OSError, RuntimeError, subprocess.SubprocessError) as err:
         warnings.warn(f"flatwm's fused CPU kernel is unavailable, using the eager path: {err}", stacklevel=2)
         return None
-    lib.ln_mish_forward.argtypes = [_P, _P, _P, _P, _P, _P, _P, _I, _I, ctypes.c_float]
-    lib.ln_mish_forward.restype = None
-    lib.ln_mish_backward.argtypes = [_P, _P, _P, _P, _P, _P, _P, _P, _P, _I, _I]
-    lib.ln_mish_backward.restype = ctypes.c_int
+    lib.ln_mish_forward.argtypes = [_P] * 7 + [_I, _I, ctypes.c_float]
+    lib.ln_simnorm_forward.argtypes = [_P] * 7 + [_I, _I, _I, ctypes.c_float]
+    lib.ln_mish_backward.argtypes = [_P] * 11 + [_I, _I]
+    lib.ln_simnorm_backward.argtypes = [_P] * 11 + [_I, _I, _I]
+    for name in ("ln_mish_forward", "ln_simnorm_forward"):
+        getattr(lib, name).restype = None
+    for name in ("ln_mish_backward", "ln_simnorm_backward"):
+        getattr(lib, name).restype = ctypes.c_int
     _lib = lib
     return lib
 
@@ -137,87 +144,108 @@ def _ptr(t: Tensor | None) -> int | None:
 
 
 def _forward(
-    lib: ctypes.CDLL, x: Tensor, c: Tensor, w: Tensor, b: Tensor, eps: float, save: bool
-) -> tuple[Tensor, ...]:
+    lib: ctypes.CDLL, x: Tensor, c: Tensor, w: Tensor, b: Tensor, eps: float, dim: int | None, save: bool
+) -> tuple[Tensor, Tensor | None, Tensor | None]:
     cols = x.shape[-1]
     rows = x.numel() // cols
     c, w, b = c.contiguous(), w.contiguous(), b.contiguous()
     y = torch.empty_like(x)
-    xhat = torch.empty_like(x) if save else None
+    mean = x.new_empty(rows) if save else None
     rstd = x.new_empty(rows) if save else None
-    with _labelled(FORWARD_EVENT):
-        lib.ln_mish_forward(*map(_ptr, (x, c, w, b, y, xhat, rstd)), rows, cols, eps)
-    return (y, xhat, rstd) if save else (y,)
+    args = (*map(_ptr, (x, c, w, b, y, mean, rstd)), rows, cols)
+    if dim is None:
+        with _labelled(EVENTS["mish"][0]):
+            lib.ln_mish_forward(*args, eps)
+    else:
+        with _labelled(EVENTS["simnorm"][0]):
+            lib.ln_simnorm_forward(*args, dim, eps)
+    return y, mean, rstd
 
 
-def eager_layer_norm_mish(x: Tensor, w: Tensor, b: Tensor, eps: float, bias: Tensor | None = None) -> Tensor:
-    """The block by its definition: Mish(LayerNorm(x + bias; w, b, eps))."""
-    from flatwm.nn.layers import mish
+def eager_layer_norm_act(
+    x: Tensor, w: Tensor, b: Tensor, eps: float, simnorm_dim: int | None = None, bias: Tensor | None = None
+) -> Tensor:
+    """The block by its definition: act(LayerNorm(x + bias; w, b, eps)), act Mish, or SimNorm
+    over groups of ``simnorm_dim`` when that is given."""
+    from flatwm.nn.layers import mish, simnorm
 
-    return mish(F.layer_norm(x if bias is None else x + bias, (x.shape[-1],), w, b, eps))
+    h = F.layer_norm(x if bias is None else x + bias, (x.shape[-1],), w, b, eps)
+    return mish(h) if simnorm_dim is None else simnorm(h, simnorm_dim)
 
 
-class _LayerNormMish(torch.autograd.Function):
+class _LayerNormAct(torch.autograd.Function):
     @staticmethod
-    def forward(ctx: Any, x: Tensor, c: Tensor, w: Tensor, b: Tensor, eps: float) -> Tensor:
+    def forward(ctx: Any, x: Tensor, c: Tensor, w: Tensor, b: Tensor, eps: float, dim: int | None) -> Tensor:
         lib = library()
         assert lib is not None
-        y, xhat, rstd = _forward(lib, x, c, w, b, eps, save=True)
-        ctx.save_for_backward(x, c, w, b, xhat, rstd)
-        ctx.eps = eps
+        y, mean, rstd = _forward(lib, x, c, w, b, eps, dim, save=True)
+        # SimNorm's backward is computed from its output, Mish's from its input alone
+        ctx.save_for_backward(x, c, w, b, mean, rstd, *(() if dim is None else (y,)))
+        ctx.eps, ctx.dim = eps, dim
         return y
 
     @staticmethod
     def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:
-        x, c, w, b, xhat, rstd = ctx.saved_tensors
+        x, c, w, b, mean, rstd, *out = ctx.saved_tensors
+        dim = ctx.dim
         if torch.is_grad_enabled():
             # double backward: differentiate the eager block, built on the saved inputs so that the
             # gradients returned stay functions of them
             inputs = [t if t.requires_grad else t.detach().requires_grad_() for t in (x, c, w, b)]
-            out = eager_layer_norm_mish(inputs[0], inputs[2], inputs[3], ctx.eps, inputs[1])
-            grads = torch.autograd.grad(out, inputs, grad, create_graph=True)
-            return *(g if need else None for g, need in zip(grads, ctx.needs_input_grad[:4])), None
+            y = eager_layer_norm_act(inputs[0], inputs[2], inputs[3], ctx.eps, dim, inputs[1])
+            grads = torch.autograd.grad(y, inputs, grad, create_graph=True)
+            return *(g if need else None for g, need in zip(grads, ctx.needs_input_grad[:4])), None, None
         lib = library()
         assert lib is not None
         cols = x.shape[-1]
         rows = x.numel() // cols
         grad = grad.contiguous()
-        w, b = w.contiguous(), b.contiguous()
         gx = torch.empty_like(x)
         gc, gw, gb = (torch.empty(cols, dtype=x.dtype) for _ in range(3))
-        with _labelled(BACKWARD_EVENT):
-            failed = lib.ln_mish_backward(*map(_ptr, (grad, xhat, rstd, w, b, gx, gw, gb, gc)), rows, cols)
+        if dim is None:
+            with _labelled(EVENTS["mish"][1]):
+                failed = lib.ln_mish_backward(
+                    *map(_ptr, (grad, x, c, mean, rstd, w.contiguous(), b.contiguous(), gx, gw, gb, gc)), rows, cols
+                )
+        else:
+            with _labelled(EVENTS["simnorm"][1]):
+                failed = lib.ln_simnorm_backward(
+                    *map(_ptr, (grad, out[0], x, c, mean, rstd, w.contiguous(), gx, gw, gb, gc)), rows, cols, dim
+                )
         if failed:
-            raise MemoryError(f"the fused LayerNorm -> Mish backward could not allocate {4 * cols} floats per thread")
-        return gx, gc, gw, gb, None
+            raise MemoryError(f"the fused LayerNorm block's backward could not allocate {5 * cols} floats per thread")
+        return gx, gc, gw, gb, None, None
 
 
 _zeros: dict[int, Tensor] = {}
 
 
-def layer_norm_mish(x: Tensor, w: Tensor, b: Tensor, eps: float) -> Tensor:
-    """Mish(LayerNorm(x; w, b, eps)) over the last axis: fused on the CPU in float32, eager otherwise."""
+def layer_norm_act(x: Tensor, w: Tensor, b: Tensor, eps: float, simnorm_dim: int | None = None) -> Tensor:
+    """act(LayerNorm(x; w, b, eps)) over the last axis, act Mish or SimNorm over groups of
+    ``simnorm_dim``: fused on the CPU in float32, eager otherwise."""
     if not (fusable(x, w, b) and x.is_contiguous() and x.numel()):
-        return eager_layer_norm_mish(x, w, b, eps)
-    return _fused(x, None, w, b, eps)
+        return eager_layer_norm_act(x, w, b, eps, simnorm_dim)
+    return _fused(x, None, w, b, eps, simnorm_dim)
 
 
-def linear_layer_norm_mish(x: Tensor, weight: Tensor, bias: Tensor, w: Tensor, b: Tensor, eps: float) -> Tensor:
-    """Mish(LayerNorm(Linear(x; weight, bias); w, b, eps)), TD-MPC2's hidden block without dropout:
+def linear_layer_norm_act(
+    x: Tensor, weight: Tensor, bias: Tensor, w: Tensor, b: Tensor, eps: float, simnorm_dim: int | None = None
+) -> Tensor:
+    """act(LayerNorm(Linear(x; weight, bias); w, b, eps)), TD-MPC2's blocks without dropout:
     where the block is fused, the bias is added in its pass instead of in one of its own."""
     if fusable(x, weight, bias, w, b):
         h = F.linear(x, weight)  # contiguous
         if h.numel() and h.dtype is torch.float32:  # not under CPU autocast to a lower precision
-            return _fused(h, bias, w, b, eps)
-    return eager_layer_norm_mish(F.linear(x, weight, bias), w, b, eps)
+            return _fused(h, bias, w, b, eps, simnorm_dim)
+    return eager_layer_norm_act(F.linear(x, weight, bias), w, b, eps, simnorm_dim)
 
 
-def _fused(x: Tensor, bias: Tensor | None, w: Tensor, b: Tensor, eps: float) -> Tensor:
+def _fused(x: Tensor, bias: Tensor | None, w: Tensor, b: Tensor, eps: float, dim: int | None) -> Tensor:
     c = bias if bias is not None else _zeros.setdefault(x.shape[-1], torch.zeros(x.shape[-1], dtype=torch.float32))
     if torch.is_grad_enabled() and (x.requires_grad or w.requires_grad or b.requires_grad or c.requires_grad):
-        return _LayerNormMish.apply(x, c, w, b, eps)
+        return _LayerNormAct.apply(x, c, w, b, eps, dim)
     assert _lib is not None
-    return _forward(_lib, x, c, w, b, eps, save=False)[0]
+    return _forward(_lib, x, c, w, b, eps, dim, save=False)[0]
 
 
 def fusable(*tensors: Tensor) -> bool:

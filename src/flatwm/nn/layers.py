@@ -5,8 +5,9 @@ vectorising, and a softmax over groups of 8 vectorises over the group (8 lanes, 
 group): at model size 1 the two took about half of planning and a third of an update, more than the
 matrix products. Both are computed here by exact formulations whose passes vectorise over the whole
 tensor; the values and gradients equal ``F.mish`` / ``F.softmax`` to fp32 rounding, and other
-devices keep the fused ATen kernels. A NormedLinear's LayerNorm -> Mish goes further on the CPU:
-one compiled pass each way (:mod:`flatwm.nn.cpu_kernels`), where a C compiler is available.
+devices keep the fused ATen kernels. A NormedLinear's LayerNorm -> Mish and LayerNorm -> SimNorm
+go further on the CPU: one compiled pass each way (:mod:`flatwm.nn.cpu_kernels`), where a C
+compiler is available.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from flatwm.nn.cpu_kernels import layer_norm_mish, linear_layer_norm_mish
+from flatwm.nn.cpu_kernels import layer_norm_act, linear_layer_norm_act
 
 
 def _mish_parts(x: Tensor) -> tuple[Tensor, Tensor]:
@@ -179,18 +180,22 @@ class NormedLinear(nn.Linear):
 
     def __init__(self, in_features: int, out_features: int, dropout: float = 0.0, act: nn.Module | None = None) -> None:
         super().__init__(in_features, out_features)
+        if isinstance(act, SimNorm) and out_features % act.dim:
+            raise ValueError(f"SimNorm groups of {act.dim} do not divide the feature size {out_features}")
         self.ln = nn.LayerNorm(out_features)
         self.act = act if act is not None else Mish()
         self.dropout = Dropout(dropout) if dropout else None
 
     def forward(self, x: Tensor) -> Tensor:
-        if type(self.act) is Mish and self.dropout is None:  # one fused pass on the CPU (flatwm.nn.cpu_kernels)
-            return linear_layer_norm_mish(x, self.weight, self.bias, self.ln.weight, self.ln.bias, self.ln.eps)
+        if type(self.act) in (Mish, SimNorm):  # one fused pass on the CPU (flatwm.nn.cpu_kernels)
+            dim = self.act.dim if isinstance(self.act, SimNorm) else None
+            if self.dropout is None:
+                return linear_layer_norm_act(x, self.weight, self.bias, self.ln.weight, self.ln.bias, self.ln.eps, dim)
+            x = self.dropout(super().forward(x))
+            return layer_norm_act(x, self.ln.weight, self.ln.bias, self.ln.eps, dim)
         x = super().forward(x)
         if self.dropout is not None:
             x = self.dropout(x)
-        if type(self.act) is Mish:
-            return layer_norm_mish(x, self.ln.weight, self.ln.bias, self.ln.eps)
         return self.act(self.ln(x))
 
 
