@@ -174,6 +174,7 @@ def test_tdmpc2_trains_on_the_suite(tmp_path, task: str) -> None:  # noqa: ANN00
 
     from flatwm.agents.tdmpc2 import TDMPC2Config
     from flatwm.config import build
+    from flatwm.train import checkpoint
     from flatwm.train.run import train
 
     cfg = build(
@@ -194,8 +195,11 @@ def test_tdmpc2_trains_on_the_suite(tmp_path, task: str) -> None:  # noqa: ANN00
     run_dir = train(cfg)
     with (run_dir / "train.csv").open() as f:
         rows = list(csv.DictReader(f))
-    assert rows and "termination_loss" in rows[-1] and math.isfinite(float(rows[-1]["consistency_loss"]))
-    assert all(int(r["episode_length"]) < 1000 for r in rows)  # a random H1 falls: episodes terminate
+    assert rows and all(int(r["episode_length"]) < 1000 for r in rows)  # a random H1 falls: episodes terminate
+    # the last update's losses, from the final checkpoint: a row of train.csv has them only if an
+    # episode ended after the pretraining burst, which a planner that keeps h1hand up may not do
+    metrics = checkpoint.load(run_dir / checkpoint.CHECKPOINT)["loop"]["train_metrics"]
+    assert "termination_loss" in metrics and math.isfinite(metrics["consistency_loss"])
 
 
 def test_crawl_never_terminates_and_obstacles_discount_on_contact() -> None:

@@ -208,7 +208,16 @@ class TDMPC2WorldModel(nn.Module):
         if target:
             return self.target_Qs(za, heads)
         if detach:
-            return self.Qs(za, heads, {k: v.detach() for k, v in self.Qs.named_parameters()})
+            # as official (track_q_grad): the live heads with their weights' gradients switched off
+            # while the graph is built, cheaper than a functional call on detached copies
+            flags = [(p, p.requires_grad) for p in self.Qs.parameters()]
+            try:
+                for p, _ in flags:
+                    p.requires_grad_(False)
+                return self.Qs(za, heads)
+            finally:
+                for p, flag in flags:
+                    p.requires_grad_(flag)
         return self.Qs(za, heads, params)
 
     def Q_value(self, z: Tensor, a: Tensor, heads: Sequence[int], reduce: str, **kwargs: bool) -> Tensor:
