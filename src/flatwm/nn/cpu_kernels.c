@@ -54,8 +54,10 @@ static inline float clamp_exp_arg(float h) {
 }
 
 /* The mean of a row of x + c (c: the preceding Linear layer's bias, added here rather than in a
- * pass of its own) and 1 / its standard deviation. */
-static inline void row_stats(const float* xr, const float* c, int64_t cols, float eps, float* mean, float* rstd) {
+ * pass of its own) and 1 / its standard deviation, also stored at keep[0] and keep[1] (their
+ * places in the saved statistics) unless they are NULL. */
+static inline void row_stats(const float* xr, const float* c, int64_t cols, float eps, float* mean, float* rstd,
+                             float* keep[2]) {
     float s = 0.f;
 #pragma omp simd reduction(+ : s)
     for (int64_t j = 0; j < cols; ++j) s += xr[j] + c[j];
@@ -68,6 +70,10 @@ static inline void row_stats(const float* xr, const float* c, int64_t cols, floa
     }
     *mean = m;
     *rstd = 1.0f / sqrtf(v / (float)cols + eps);
+    if (keep[0]) {
+        *keep[0] = m;
+        *keep[1] = *rstd;
+    }
 }
 
 /* y = Mish(LayerNorm(x + c) w + b) for each of `rows` rows of `cols`. When mean is not NULL the
@@ -80,11 +86,8 @@ void ln_mish_forward(const float* x, const float* c, const float* w, const float
         const float* xr = x + i * cols;
         float* yr = y + i * cols;
         float m, rs;
-        row_stats(xr, c, cols, eps, &m, &rs);
-        if (mean) {
-            mean[i] = m;
-            rstd[i] = rs;
-        }
+        float* keep[2] = {mean ? mean + i : NULL, mean ? rstd + i : NULL};
+        row_stats(xr, c, cols, eps, &m, &rs, keep);
 #pragma omp simd
         for (int64_t j = 0; j < cols; ++j) {
             float h = (xr[j] + c[j] - m) * rs * w[j] + b[j];
@@ -125,11 +128,8 @@ void ln_simnorm_forward(const float* x, const float* c, const float* w, const fl
         const float* xr = x + i * cols;
         float* yr = y + i * cols;
         float m, rs;
-        row_stats(xr, c, cols, eps, &m, &rs);
-        if (mean) {
-            mean[i] = m;
-            rstd[i] = rs;
-        }
+        float* keep[2] = {mean ? mean + i : NULL, mean ? rstd + i : NULL};
+        row_stats(xr, c, cols, eps, &m, &rs, keep);
 #pragma omp simd
         for (int64_t j = 0; j < cols; ++j) yr[j] = (xr[j] + c[j] - m) * rs * w[j] + b[j];
         /* with the group size a constant the compiler unrolls and vectorises the groups: 8 is
