@@ -199,18 +199,18 @@ class _LayerNormAct(torch.autograd.Function):
         assert lib is not None
         cols = x.shape[-1]
         rows = x.numel() // cols
-        grad = grad.contiguous()
+        grad, c, w = grad.contiguous(), c.contiguous(), w.contiguous()
         gx = torch.empty_like(x)
         gc, gw, gb = (torch.empty(cols, dtype=x.dtype) for _ in range(3))
         if dim is None:
             with _labelled(EVENTS["mish"][1]):
                 failed = lib.ln_mish_backward(
-                    *map(_ptr, (grad, x, c, mean, rstd, w.contiguous(), b.contiguous(), gx, gw, gb, gc)), rows, cols
+                    *map(_ptr, (grad, x, c, mean, rstd, w, b.contiguous(), gx, gw, gb, gc)), rows, cols
                 )
         else:
             with _labelled(EVENTS["simnorm"][1]):
                 failed = lib.ln_simnorm_backward(
-                    *map(_ptr, (grad, out[0], x, c, mean, rstd, w.contiguous(), gx, gw, gb, gc)), rows, cols, dim
+                    *map(_ptr, (grad, out[0], x, c, mean, rstd, w, gx, gw, gb, gc)), rows, cols, dim
                 )
         if failed:
             raise MemoryError(f"the fused LayerNorm block's backward could not allocate {5 * cols} floats per thread")
