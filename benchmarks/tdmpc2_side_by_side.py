@@ -9,6 +9,8 @@ real dm_control task (action repeat 2), one update). Medians over the timed roun
 
     python benchmarks/tdmpc2_side_by_side.py --official-python /path/venv/bin/python \
         --official-src /path/tdmpc2/tdmpc2 [--old-src /path/worktree/src] [--repeats 10]
+    python benchmarks/tdmpc2_side_by_side.py --old-src /path/worktree/src \
+        --configs cartpole-swingup:1:1 --out /tmp/ab.json   # flatwm against an earlier flatwm only
 
 The official code is run, never copied: it must be patched locally to run on the CPU (its
 ``cuda:0`` devices, ``mem_get_info``, Adam ``capturable=True``), as README's benchmark notes say.
@@ -163,20 +165,37 @@ def _revision(path: str) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--official-python", required=True, help="the python of the official code's venv")
-    parser.add_argument("--official-src", type=Path, required=True, help="the official tdmpc2/ source folder")
+    parser.add_argument("--official-python", default=None, help="the python of the official code's venv")
+    parser.add_argument("--official-src", type=Path, default=None, help="the official tdmpc2/ source folder")
     parser.add_argument("--old-src", default=None, help="src/ of an earlier flatwm checkout, timed beside")
     parser.add_argument("--repeats", type=int, default=10, help="timed rounds after 2 warm-up rounds")
+    parser.add_argument(
+        "--configs",
+        default=",".join(f"{t}:{m}:{n}" for t, m, n in CONFIGS),
+        help="task:model_size:threads, comma-separated (default: issue 13's four)",
+    )
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
+    if (args.official_python is None) != (args.official_src is None):
+        parser.error("--official-python and --official-src go together (give both, or neither)")
+    if args.official_python is None and args.old_src is None:
+        parser.error("nothing to compare with: give --official-python/--official-src, --old-src, or both")
+    configs = []
+    for item in args.configs.split(","):
+        parts = item.split(":")
+        if len(parts) != 3 or not parts[1].isdigit() or not parts[2].isdigit():
+            parser.error(f"--configs entry {item!r} is not task:model_size:threads, e.g. cartpole-swingup:1:1")
+        configs.append((parts[0], int(parts[1]), int(parts[2])))
     here = str(Path(__file__).resolve().parents[1] / "src")
     results: dict[str, dict[str, dict[str, float]]] = {}
-    for task, size, threads in CONFIGS:
+    for task, size, threads in configs:
         argv = [task, str(size), str(threads)]
-        workers = {
-            "official": Worker(args.official_python, OFFICIAL, args.official_src, str(args.official_src), argv),
-            "flatwm": Worker(sys.executable, FLATWM, None, here, argv),
-        }
+        workers: dict[str, Worker] = {}
+        if args.official_python:
+            workers["official"] = Worker(
+                args.official_python, OFFICIAL, args.official_src, str(args.official_src), argv
+            )
+        workers["flatwm"] = Worker(sys.executable, FLATWM, None, here, argv)
         if args.old_src:
             workers["flatwm_before"] = Worker(sys.executable, FLATWM, None, args.old_src, argv)
         times: dict[str, dict[str, list[float]]] = {
@@ -193,7 +212,7 @@ def main() -> None:
         key = f"{task} size={size} threads={threads}"
         results[key] = {w: {c: statistics.median(v) for c, v in cs.items()} for w, cs in times.items()}
         row = results[key]
-        ratios = {c: row["official"][c] / row["flatwm"][c] for c in row["flatwm"]}
+        ratios = {c: row["official"][c] / row["flatwm"][c] for c in row["flatwm"]} if "official" in row else {}
         if "flatwm_before" in row:
             ratios |= {f"{c}_vs_before": row["flatwm_before"][c] / row["flatwm"][c] for c in row["flatwm"]}
         row["speedup"] = ratios
@@ -203,8 +222,8 @@ def main() -> None:
         "repeats": args.repeats,
         "load_after": os.getloadavg(),
         "revisions": {
-            name: _revision(path)
-            for name, path in (("flatwm", here), ("flatwm_before", args.old_src), ("official", str(args.official_src)))
+            name: _revision(str(path))
+            for name, path in (("flatwm", here), ("flatwm_before", args.old_src), ("official", args.official_src))
             if path
         },
         "old_src": args.old_src,
