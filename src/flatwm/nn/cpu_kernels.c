@@ -53,26 +53,27 @@ static inline float clamp_exp_arg(float h) {
     return h < 20.f ? h : 20.f;
 }
 
-/* The mean of a row of x + c (c: the preceding Linear layer's bias, added here rather than in a
- * pass of its own) and 1 / its standard deviation, also stored at keep[0] and keep[1] (their
- * places in the saved statistics) unless they are NULL. */
-static inline void row_stats(const float* xr, const float* c, int64_t cols, float eps, float* mean, float* rstd,
-                             float* keep[2]) {
+/* The mean of row i of x + c (c: the preceding Linear layer's bias, added here rather than in a
+ * pass of its own) and 1 / its standard deviation, into *m and *rs, and also into mean[i] and
+ * rstd[i] for the backward unless mean is NULL. */
+static inline void row_stats(const float* xr, const float* c, int64_t cols, float eps, int64_t i, float* mean,
+                             float* rstd, float* m, float* rs) {
     float s = 0.f;
 #pragma omp simd reduction(+ : s)
     for (int64_t j = 0; j < cols; ++j) s += xr[j] + c[j];
-    float m = s / (float)cols;
+    float mu = s / (float)cols;
     float v = 0.f;
 #pragma omp simd reduction(+ : v)
     for (int64_t j = 0; j < cols; ++j) {
-        float d = xr[j] + c[j] - m;
+        float d = xr[j] + c[j] - mu;
         v += d * d;
     }
-    *mean = m;
-    *rstd = 1.0f / sqrtf(v / (float)cols + eps);
-    if (keep[0]) {
-        *keep[0] = m;
-        *keep[1] = *rstd;
+    float r = 1.0f / sqrtf(v / (float)cols + eps);
+    *m = mu;
+    *rs = r;
+    if (mean) {
+        mean[i] = mu;
+        rstd[i] = r;
     }
 }
 
@@ -86,8 +87,7 @@ void ln_mish_forward(const float* x, const float* c, const float* w, const float
         const float* xr = x + i * cols;
         float* yr = y + i * cols;
         float m, rs;
-        float* keep[2] = {mean ? mean + i : NULL, mean ? rstd + i : NULL};
-        row_stats(xr, c, cols, eps, &m, &rs, keep);
+        row_stats(xr, c, cols, eps, i, mean, rstd, &m, &rs);
 #pragma omp simd
         for (int64_t j = 0; j < cols; ++j) {
             float h = (xr[j] + c[j] - m) * rs * w[j] + b[j];
@@ -128,8 +128,7 @@ void ln_simnorm_forward(const float* x, const float* c, const float* w, const fl
         const float* xr = x + i * cols;
         float* yr = y + i * cols;
         float m, rs;
-        float* keep[2] = {mean ? mean + i : NULL, mean ? rstd + i : NULL};
-        row_stats(xr, c, cols, eps, &m, &rs, keep);
+        row_stats(xr, c, cols, eps, i, mean, rstd, &m, &rs);
 #pragma omp simd
         for (int64_t j = 0; j < cols; ++j) yr[j] = (xr[j] + c[j] - m) * rs * w[j] + b[j];
         /* with the group size a constant the compiler unrolls and vectorises the groups: 8 is
