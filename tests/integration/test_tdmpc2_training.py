@@ -2,12 +2,14 @@
 
 The tests about the training loop itself (determinism, resume) run on a Gymnasium Pendulum cut
 at 50-step episodes (tests/integration/tiny.py): its seeding and pretraining burst are a tenth of
-a dm_control task's. One dm_control run with SAM off serves the smoke test and the CLI's eval."""
+a dm_control task's. One dm_control run with SAM off serves the smoke test and the CLI's eval;
+in this module dm_control's episodes are cut at 100 steps (tiny.episodes_cut_at)."""
 
 from __future__ import annotations
 
 import csv
 import json
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -16,7 +18,7 @@ import torch
 pytest.importorskip("dm_control")
 pytest.importorskip("gymnasium")
 
-from tiny import TINY_SHORT, TINY_TDMPC2  # noqa: E402
+from tiny import TINY_SHORT, TINY_TDMPC2, episodes_cut_at  # noqa: E402
 
 from flatwm import cli  # noqa: E402
 from flatwm.agents.tdmpc2 import TDMPC2Agent, TDMPC2Config  # noqa: E402
@@ -25,12 +27,16 @@ from flatwm.envs import make  # noqa: E402
 from flatwm.train import checkpoint  # noqa: E402
 from flatwm.train.run import train  # noqa: E402
 
+DMC_EPISODE = 100
+# one episode of seeding, its burst of 100 updates, one more episode with an update per step
 TINY = {
     **TINY_TDMPC2,
     "task": "dmc/cartpole-swingup",
-    "eval_freq": 1000,
+    "seed_steps": DMC_EPISODE,
+    "steps": 2 * DMC_EPISODE,
+    "eval_freq": 2 * DMC_EPISODE,
     "eval_episodes": 1,
-    "checkpoint_freq": 500,
+    "checkpoint_freq": DMC_EPISODE,
     "threads": 1,
 }
 # 50 random steps, a burst of 50 updates, 100 more steps each with an update; an evaluation every 50
@@ -53,6 +59,12 @@ def rows(path: Path) -> list[dict[str, str]]:
 
 def final_weights(run_dir: Path) -> dict[str, torch.Tensor]:
     return checkpoint.load(run_dir / checkpoint.CHECKPOINT)["agent"]["model"]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def short_dmc_episodes() -> Iterator[None]:
+    with episodes_cut_at("dmc", DMC_EPISODE):
+        yield
 
 
 @pytest.fixture(scope="module")
@@ -205,7 +217,8 @@ def test_cli_describe_eval_and_errors(sam_off_run: Path, capsys: pytest.CaptureF
     code, out, err = flatwm("eval", f"checkpoint={run_dir}", "eval_episodes=1")
     assert code == 0, err
     result = json.loads(out)
-    assert result["step"] == 1001 and len(result["value_error"]) == 1 and result["episode_length"] == 500
+    assert result["step"] == TINY["steps"] + 1 and len(result["value_error"]) == 1
+    assert result["episode_length"] == DMC_EPISODE
 
     for args, message in (
         (("train", "task=dmc/dog-rn"), "did you mean dmc/dog-run"),

@@ -1,17 +1,21 @@
 """TWISTER trained for real on ALE Pong at tiny sizes: SAM off and on, run files, a killed run
-resumed to the same result, and the CLI."""
+resumed to the same result, and the CLI. Pong's episodes are cut at 100 steps here
+(tiny.episodes_cut_at): an evaluation is then a tenth of a random agent's full game."""
 
 from __future__ import annotations
 
 import csv
 import json
 import math
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import torch
 
 pytest.importorskip("ale_py")
+
+from tiny import episodes_cut_at  # noqa: E402
 
 from flatwm.agents.twister import TwisterAgent, TwisterConfig, make_agent  # noqa: E402
 from flatwm.config import build  # noqa: E402
@@ -39,10 +43,16 @@ TINY = {
     "progress": False,
     "threads": 1,
 }
-# Pong's random-action episodes outlast these runs: the prefill of 20 windows of 16 is the reset
+# Pong's episodes (cut at 100 steps) outlast these runs: the prefill of 20 windows of 16 is the reset
 # and 34 steps, the 34th trained on, so a run of `steps` trained steps ends at env_step steps + 33
 PREFILL_STEPS = 20 + 16 - 3
 CLOCK = {"elapsed_time", "steps_per_second", "time/world_model_s", "time/actor_critic_s"}  # wall times
+
+
+@pytest.fixture(scope="module", autouse=True)
+def short_pong_episodes() -> Iterator[None]:
+    with episodes_cut_at("atari", 100):
+        yield
 
 
 def config(run_dir: Path, **overrides: object) -> TwisterConfig:
@@ -100,7 +110,7 @@ def test_tiny_twister_trains_on_pong_with_sam_off_and_on(
 def test_a_run_of_short_episodes_makes_its_updates_evaluates_on_cadence_and_evicts_nothing(tmp_path: Path) -> None:
     # as the official schedule: `steps` updates after the prefill, an evaluation every `eval_freq`
     # of them, and a replay that keeps every step however many episode resets it also holds
-    cfg = config(tmp_path, steps=48, prefill=2, eval_freq=16, eval_episodes=1)
+    cfg = config(tmp_path, steps=32, prefill=2, eval_freq=16, eval_episodes=1)
     env = AtariEnv("Pong", cfg.seed, max_frames=8)  # episodes of 2 steps (time limit of 8 frames)
     torch.manual_seed(cfg.seed)
     agent = make_agent(cfg, env, torch.device("cpu"))
@@ -108,12 +118,12 @@ def test_a_run_of_short_episodes_makes_its_updates_evaluates_on_cadence_and_evic
     state = trainer.train()
     env.close()
     # 17 entries (2 windows of 16) at the 11th environment step, the first trained on
-    assert agent.updates == 48 and state.step == 48 and state.env_step == 48 + 10
+    assert agent.updates == 32 and state.step == 32 and state.env_step == 32 + 10
     buffer = trainer.buffer
-    assert state.episode == 29 and buffer.total == state.env_step + state.episode  # every step, and a reset per episode
+    assert state.episode == 21 and buffer.total == state.env_step + state.episode  # every step, and a reset per episode
     assert buffer.total <= buffer.capacity  # nothing evicted (a ring of steps + seq_len + prefill would have)
     evals = [(r["step"], r["updates"]) for r in rows(tmp_path / "eval.csv")]
-    assert evals == [("16", "16"), ("32", "32"), ("48", "48")]
+    assert evals == [("16", "16"), ("32", "32")]
 
 
 def test_killed_run_resumes_to_the_same_result(

@@ -14,7 +14,7 @@ import pytest
 pytest.importorskip("dm_control")
 cv2 = pytest.importorskip("cv2")
 
-from tiny import TINY_TDMPC2  # noqa: E402
+from tiny import TINY_TDMPC2, episodes_cut_at  # noqa: E402
 
 from flatwm.agents.tdmpc2 import TDMPC2Config  # noqa: E402
 from flatwm.cli import main  # noqa: E402
@@ -37,17 +37,18 @@ def read_video(path: Path) -> tuple[list[np.ndarray], float]:
 
 def test_training_with_save_video_writes_the_first_episode_of_each_evaluation_frame_by_frame(tmp_path: Path) -> None:
     # one evaluation (step 0; the run ends at step 1, before the next episode boundary) of two
-    # episodes: each video is ~500 software-rendered frames, the bulk of this test's time.
-    # Training itself: test_tdmpc2_training.py
+    # episodes, cut at 100 steps: each video is 101 software-rendered frames, the bulk of this
+    # test's time. Training itself: test_tdmpc2_training.py
+    episode = 100
     cfg = build(
         TDMPC2Config,
         {
             **TINY_TDMPC2,
             "task": "dmc/cartpole-swingup",
             "mpc": False,
-            "seed_steps": 500,  # seeding outlasts the run: no update
+            "seed_steps": episode,  # seeding outlasts the run: no update
             "steps": 1,
-            "eval_freq": 500,
+            "eval_freq": episode,
             "eval_episodes": 2,
             "checkpoint_freq": 0,
             "threads": 1,
@@ -55,15 +56,16 @@ def test_training_with_save_video_writes_the_first_episode_of_each_evaluation_fr
             "run_dir": str(tmp_path / "run"),
         },
     )
-    run_dir = train(cfg)
+    with episodes_cut_at("dmc", episode):
+        run_dir = train(cfg)
+        env = make(cfg.task, cfg.seed)
     with (run_dir / "eval.csv").open() as f:
         evals = list(csv.DictReader(f))
     videos = sorted(p.name for p in (run_dir / "videos").iterdir())
     assert videos == [f"step_{r['step']}.mp4" for r in evals] == ["step_0.mp4"]  # one per evaluation
     frames, fps = read_video(run_dir / "videos" / "step_0.mp4")
-    env = make(cfg.task, cfg.seed)
     # only the first of the two episodes: the reset frame, then one per decision
-    assert len(frames) == env.max_episode_steps + 1 == float(evals[0]["episode_length"]) + 1
+    assert len(frames) == env.max_episode_steps + 1 == float(evals[0]["episode_length"]) + 1 == episode + 1
     assert frames[0].shape == (240, 320, 3) and fps == pytest.approx(50.0)  # 2 x 0.01 s per decision
     env.reset()
     first = env.render().astype(float)  # the run's environment, made with the same seed, reset first

@@ -1,6 +1,10 @@
 """A TD-MPC2 small enough to train in seconds, for the integration tests (a module of its own
 name: the unit tests' conftest would shadow one imported from ``conftest``), and a short-episode
-Gymnasium task for the tests that are about the training loop rather than an environment."""
+Gymnasium task for the tests that are about the training loop rather than an environment, and
+the suites' own environments with their episodes cut short."""
+
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 # model_size 1 narrowed, MPPI and batches shrunk; seeding one 500-step episode, as few as training allows
 TINY_TDMPC2 = {
@@ -37,3 +41,22 @@ else:
         )
 # seeding one 50-step episode: 50 random steps, a burst of 50 updates, then one update per step
 TINY_SHORT = {**TINY_TDMPC2, "task": SHORT_TASK, "env_import": "tiny", "seed_steps": SHORT_EPISODE, "steps": 150}
+
+
+@contextmanager
+def episodes_cut_at(suite: str, steps: int) -> Iterator[None]:
+    """The ``suite``'s real environments, with each episode cut at ``steps`` decisions (a time
+    limit, as at the end of a full episode): the seeding, the pretraining burst and each
+    evaluation of a run shrink with it, and nothing else changes."""
+    import pytest  # here: a sweep's workers import this module for its task
+
+    with pytest.MonkeyPatch.context() as patch:
+        if suite == "atari":
+            from flatwm.envs import atari
+
+            frames = steps * atari.FRAME_SKIP
+            patch.setattr(atari, "make", lambda name, seed: atari.AtariEnv(name, seed, max_frames=frames))
+        else:
+            module = {"dmc": "flatwm.envs.dmc", "humanoidbench": "flatwm.envs.humanoidbench.env"}[suite]
+            patch.setattr(f"{module}.EPISODE_STEPS", steps)
+        yield

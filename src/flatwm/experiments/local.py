@@ -1,5 +1,11 @@
 """Run a sweep on this machine: a supervisor that starts one worker process per run.
 
+Workers are forked from a server process that has imported torch and flatwm's training code
+and run nothing: a worker starts in 0.05 s instead of the ~8 s a fresh interpreter spends on
+those imports here (torch, and torch._dynamo, which torch imports at the first optimiser). Each
+still runs in a process of its own with no torch, thread or environment state from another run,
+under the supervisor's environment variables and sys.path as they are when the run starts.
+
 Each run's state is read from its directory, so a second invocation picks up where the first
 stopped: a complete run is skipped, a run with a checkpoint is resumed, a failed run is tried
 again (its traceback kept in ``failure.txt``), and a failure never stops the other runs. A run
@@ -12,14 +18,12 @@ supervisor, however it ends.
 
 from __future__ import annotations
 
-import ctypes
 import dataclasses
 import json
 import multiprocessing as mp
 import os
 import pickle
 import signal
-import sys
 import threading
 import time
 import traceback
@@ -158,15 +162,17 @@ def run_local(
     todo, outcomes = split_done(runs, report)
     total = len(runs)
     queue = deque(todo)
-    ctx = mp.get_context("spawn")  # a fresh interpreter per worker: no shared torch or env state
+    ctx = worker_context()
     live: dict[Connection, tuple[Any, Run]] = {}
+    # every worker gets the read end; it sees EOF when the supervisor closes this end or dies
+    lifeline, alive = ctx.Pipe(duplex=False)
 
     def finish(outcome: Outcome) -> None:
         outcomes.append(outcome)
         if report:
             report(outcome, len(outcomes), total)
 
-    with stop_signals() as stopped:
+    with stop_signals() as stopped, lifeline, alive:
         last = time.monotonic()
         while (queue or live) and not stopped:
             while queue and len(live) < workers and not stopped:
@@ -177,7 +183,8 @@ def run_local(
                     continue
                 receive, send = ctx.Pipe(duplex=False)
                 process = ctx.Process(
-                    target=_worker, args=(with_threads(run, threads_per_run), retries, send, os.getpid())
+                    target=_worker,
+                    args=(with_threads(run, threads_per_run), retries, send, lifeline, dict(os.environ)),
                 )
                 process.start()
                 send.close()  # the worker's end: EOF here once the worker is gone, however it ended
@@ -217,29 +224,42 @@ def stop_signals() -> Iterator[list[int]]:
             signal.signal(s, handler)
 
 
-def _worker(run: Run, retries: int, send: Connection, parent: int) -> None:
-    """A worker process: dies with its parent, runs ``run``, sends back the outcome."""
+# imported once by the fork server; a suite's simulator is not (dm_control picks its renderer
+# from MUJOCO_GL as it is imported), nor is anything a run's env.import names
+PRELOAD = ["flatwm.train.run", "flatwm.train.offline", "torch._dynamo"]
+
+
+def worker_context() -> Any:
+    """The multiprocessing context workers start from: a fork server where the platform has one."""
+    if "forkserver" not in mp.get_all_start_methods():
+        return mp.get_context("spawn")
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(PRELOAD)
+    return ctx
+
+
+def _worker(run: Run, retries: int, send: Connection, supervisor: Connection, environ: dict[str, str]) -> None:
+    """A worker process: dies with the supervisor, runs ``run``, sends back the outcome."""
     os.setpgrp()  # its own group: a terminal's Ctrl-C reaches the supervisor, which stops it
-    _die_with_parent(parent)
+    _die_with(supervisor)
+    # the fork server's variables are those of when it started (multiprocessing sets sys.path)
+    os.environ.clear()
+    os.environ.update(environ)
     send.send(execute(run, retries))
     send.close()
 
 
-def _die_with_parent(parent: int) -> None:
-    """SIGTERM this process when ``parent`` ends, so a killed supervisor leaves no orphan."""
-    if sys.platform.startswith("linux"):
-        pr_set_pdeathsig = 1
-        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
-    else:  # no prctl: poll the parent instead
+def _die_with(supervisor: Connection) -> None:
+    """SIGTERM this process when the supervisor ends, however it ends: ``supervisor`` is the read
+    end of a pipe only the supervisor can write to, and it reads EOF once the supervisor is gone
+    (its parent is the fork server, which outlives it until its workers exit)."""
 
-        def watch() -> None:
-            while os.getppid() == parent:
-                time.sleep(1.0)
-            os.kill(os.getpid(), signal.SIGTERM)
-
-        threading.Thread(target=watch, daemon=True).start()
-    if os.getppid() != parent:  # it ended before the line above took effect
+    def watch() -> None:
+        with suppress(EOFError):
+            supervisor.recv()  # nothing is ever sent
         os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=watch, daemon=True).start()
 
 
 def _collect(conn: Connection, process: Any, run: Run) -> Outcome:
