@@ -77,24 +77,15 @@ static inline void row_stats(const float* xr, const float* c, int64_t cols, floa
     }
 }
 
-/* y = Mish(LayerNorm(x + c) w + b) for each of `rows` rows of `cols`. When mean is not NULL the
- * rows' means and 1 / std are stored for the backward, which recomputes the normalised rows from
- * x with the same operations (bit for bit what the forward used): the forward writes y alone. */
-void ln_mish_forward(const float* x, const float* c, const float* w, const float* b, float* y, float* mean,
-                     float* rstd, int64_t rows, int64_t cols, float eps) {
-#pragma omp parallel for schedule(static) if (rows * cols >= PARALLEL_MIN)
-    for (int64_t i = 0; i < rows; ++i) {
-        const float* xr = x + i * cols;
-        float* yr = y + i * cols;
-        float m, rs;
-        row_stats(xr, c, cols, eps, i, mean, rstd, &m, &rs);
+/* y = Mish(h), h = (x + c - m) rs w + b, for one row. */
+static inline void mish_row(const float* xr, const float* c, float m, float rs, const float* w, const float* b,
+                            float* yr, int64_t cols) {
 #pragma omp simd
-        for (int64_t j = 0; j < cols; ++j) {
-            float h = (xr[j] + c[j] - m) * rs * w[j] + b[j];
-            float e = exp_reduced(clamp_exp_arg(h));
-            float n = e * (e + 2.f);
-            yr[j] = h * (n / (n + 2.f));
-        }
+    for (int64_t j = 0; j < cols; ++j) {
+        float h = (xr[j] + c[j] - m) * rs * w[j] + b[j];
+        float e = exp_reduced(clamp_exp_arg(h));
+        float n = e * (e + 2.f);
+        yr[j] = h * (n / (n + 2.f));
     }
 }
 
@@ -119,24 +110,35 @@ static inline void group_softmax(float* yr, int64_t cols, int64_t dim) {
     }
 }
 
-/* y = SimNorm(LayerNorm(x + c) w + b), SimNorm a softmax over each group of `dim` consecutive
- * features (group_softmax). Statistics saved as in ln_mish_forward. */
-void ln_simnorm_forward(const float* x, const float* c, const float* w, const float* b, float* y, float* mean,
-                        float* rstd, int64_t rows, int64_t cols, int64_t dim, float eps) {
+/* y = SimNorm(h), h = (x + c - m) rs w + b, for one row: a softmax over each group of `dim`
+ * consecutive features (group_softmax). */
+static inline void simnorm_row(const float* xr, const float* c, float m, float rs, const float* w, const float* b,
+                               float* yr, int64_t cols, int64_t dim) {
+#pragma omp simd
+    for (int64_t j = 0; j < cols; ++j) yr[j] = (xr[j] + c[j] - m) * rs * w[j] + b[j];
+    /* with the group size a constant the compiler unrolls and vectorises the groups: 8 is
+     * TD-MPC2's, and 4x faster so */
+    if (dim == 8)
+        group_softmax(yr, cols, 8);
+    else
+        group_softmax(yr, cols, dim);
+}
+
+/* y = act(LayerNorm(x + c) w + b) for each of `rows` rows of `cols`, act Mish when dim is 0,
+ * else SimNorm over groups of dim (dividing cols). When mean is not NULL the rows' means and
+ * 1 / std are stored for the backward, which recomputes the normalised rows from x with the same
+ * operations (bit for bit what the forward used): the forward writes y alone. */
+void ln_act_forward(const float* x, const float* c, const float* w, const float* b, float* y, float* mean,
+                    float* rstd, int64_t rows, int64_t cols, int64_t dim, float eps) {
 #pragma omp parallel for schedule(static) if (rows * cols >= PARALLEL_MIN)
     for (int64_t i = 0; i < rows; ++i) {
         const float* xr = x + i * cols;
-        float* yr = y + i * cols;
         float m, rs;
         row_stats(xr, c, cols, eps, i, mean, rstd, &m, &rs);
-#pragma omp simd
-        for (int64_t j = 0; j < cols; ++j) yr[j] = (xr[j] + c[j] - m) * rs * w[j] + b[j];
-        /* with the group size a constant the compiler unrolls and vectorises the groups: 8 is
-         * TD-MPC2's, and 4x faster so */
-        if (dim == 8)
-            group_softmax(yr, cols, 8);
+        if (dim == 0)
+            mish_row(xr, c, m, rs, w, b, y + i * cols, cols);
         else
-            group_softmax(yr, cols, dim);
+            simnorm_row(xr, c, m, rs, w, b, y + i * cols, cols, dim);
     }
 }
 
@@ -211,41 +213,21 @@ static inline int thread_slot(void) {
 #endif
 }
 
-/* Given dL/dy, dL/dx for each row, and dL/dw, dL/db, dL/dc summed over the rows into gw, gb, gc.
- * Mish'(h) = t + h sigmoid(h) (1 - t^2). Returns 0, or -1 if its scratch memory was refused. */
-int ln_mish_backward(const float* gy, const float* x, const float* c, const float* mean, const float* rstd,
-                     const float* w, const float* b, float* gx, float* gw, float* gb, float* gc, int64_t rows,
-                     int64_t cols) {
-    int slots;
-    float* scratch = backward_scratch(rows, cols, &slots);
-    if (scratch == NULL) return -1;
-#pragma omp parallel num_threads(slots) if (slots > 1)
-    {
-        float* t = scratch + (size_t)thread_slot() * SLICES * (size_t)cols;
-        float* xh = t + XHAT * cols;
-        float* gh = t + GH * cols;
-#pragma omp for schedule(static)
-        for (int64_t i = 0; i < rows; ++i) {
-            const float* gyr = gy + i * cols;
-            normalised_row(x + i * cols, c, mean[i], rstd[i], xh, cols);
+/* dL/dh of Mish for one row, h = xhat w + b: Mish'(h) = t + h sigmoid(h) (1 - t^2). */
+static inline void mish_backward_row(const float* gyr, const float* xh, const float* w, const float* b, float* gh,
+                                     int64_t cols) {
 #pragma omp simd
-            for (int64_t j = 0; j < cols; ++j) {
-                float h = xh[j] * w[j] + b[j];
-                float e = exp_reduced(clamp_exp_arg(h));
-                float n = e * (e + 2.f);
-                float tt = n / (n + 2.f);
-                float sig = e / (e + 1.f);
-                gh[j] = gyr[j] * (tt + h * sig * (1.f - tt * tt));
-            }
-            layer_norm_backward_row(t, w, rstd[i], gx + i * cols, cols);
-        }
+    for (int64_t j = 0; j < cols; ++j) {
+        float h = xh[j] * w[j] + b[j];
+        float e = exp_reduced(clamp_exp_arg(h));
+        float n = e * (e + 2.f);
+        float tt = n / (n + 2.f);
+        float sig = e / (e + 1.f);
+        gh[j] = gyr[j] * (tt + h * sig * (1.f - tt * tt));
     }
-    sum_slots(scratch, slots, gw, gb, gc, cols);
-    free(scratch);
-    return 0;
 }
 
-/* dL/dh = y (dL/dy - sum over the group of dL/dy y), the softmax's backward from its output. */
+/* dL/dh of SimNorm for one row, from its output y: y (dL/dy - sum over the group of dL/dy y). */
 static inline void group_softmax_backward(const float* gyr, const float* yr, float* gh, int64_t cols, int64_t dim) {
     for (int64_t g = 0; g < cols; g += dim) {
         float dot = 0.f;
@@ -254,11 +236,12 @@ static inline void group_softmax_backward(const float* gyr, const float* yr, flo
     }
 }
 
-/* The SimNorm block's backward from its output y: dL/dh = y (dL/dy - sum over the group of
- * dL/dy y), then the LayerNorm backward. Returns 0, or -1 if its scratch memory was refused. */
-int ln_simnorm_backward(const float* gy, const float* y, const float* x, const float* c, const float* mean,
-                        const float* rstd, const float* w, float* gx, float* gw, float* gb, float* gc, int64_t rows,
-                        int64_t cols, int64_t dim) {
+/* Given dL/dy, dL/dx for each row, and dL/dw, dL/db, dL/dc summed over the rows into gw, gb, gc,
+ * for the block of ln_act_forward (dim 0: Mish, else SimNorm, whose backward needs its output y;
+ * Mish's needs b, and y may be NULL). Returns 0, or -1 if its scratch memory was refused. */
+int ln_act_backward(const float* gy, const float* y, const float* x, const float* c, const float* mean,
+                    const float* rstd, const float* w, const float* b, float* gx, float* gw, float* gb, float* gc,
+                    int64_t rows, int64_t cols, int64_t dim) {
     int slots;
     float* scratch = backward_scratch(rows, cols, &slots);
     if (scratch == NULL) return -1;
@@ -270,12 +253,13 @@ int ln_simnorm_backward(const float* gy, const float* y, const float* x, const f
 #pragma omp for schedule(static)
         for (int64_t i = 0; i < rows; ++i) {
             const float* gyr = gy + i * cols;
-            const float* yr = y + i * cols;
             normalised_row(x + i * cols, c, mean[i], rstd[i], xh, cols);
-            if (dim == 8)  /* a constant group size, as in the forward */
-                group_softmax_backward(gyr, yr, gh, cols, 8);
+            if (dim == 0)
+                mish_backward_row(gyr, xh, w, b, gh, cols);
+            else if (dim == 8) /* a constant group size, as in the forward */
+                group_softmax_backward(gyr, y + i * cols, gh, cols, 8);
             else
-                group_softmax_backward(gyr, yr, gh, cols, dim);
+                group_softmax_backward(gyr, y + i * cols, gh, cols, dim);
             layer_norm_backward_row(t, w, rstd[i], gx + i * cols, cols);
         }
     }

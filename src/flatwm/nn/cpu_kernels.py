@@ -121,14 +121,10 @@ def library() -> ctypes.CDLL | None:
     except (OSError, RuntimeError, subprocess.SubprocessError) as err:
         warnings.warn(f"flatwm's fused CPU kernel is unavailable, using the eager path: {err}", stacklevel=2)
         return None
-    lib.ln_mish_forward.argtypes = [_P] * 7 + [_I, _I, ctypes.c_float]
-    lib.ln_simnorm_forward.argtypes = [_P] * 7 + [_I, _I, _I, ctypes.c_float]
-    lib.ln_mish_backward.argtypes = [_P] * 11 + [_I, _I]
-    lib.ln_simnorm_backward.argtypes = [_P] * 11 + [_I, _I, _I]
-    for name in ("ln_mish_forward", "ln_simnorm_forward"):
-        getattr(lib, name).restype = None
-    for name in ("ln_mish_backward", "ln_simnorm_backward"):
-        getattr(lib, name).restype = ctypes.c_int
+    lib.ln_act_forward.argtypes = [_P] * 7 + [_I, _I, _I, ctypes.c_float]
+    lib.ln_act_forward.restype = None
+    lib.ln_act_backward.argtypes = [_P] * 12 + [_I, _I, _I]
+    lib.ln_act_backward.restype = ctypes.c_int
     _lib = lib
     return lib
 
@@ -152,13 +148,8 @@ def _forward(
     y = torch.empty_like(x)
     mean = x.new_empty(rows) if save else None
     rstd = x.new_empty(rows) if save else None
-    args = (*map(_ptr, (x, c, w, b, y, mean, rstd)), rows, cols)
-    if dim is None:
-        with _labelled(EVENTS["mish"][0]):
-            lib.ln_mish_forward(*args, eps)
-    else:
-        with _labelled(EVENTS["simnorm"][0]):
-            lib.ln_simnorm_forward(*args, dim, eps)
+    with _labelled(EVENTS["mish" if dim is None else "simnorm"][0]):
+        lib.ln_act_forward(*map(_ptr, (x, c, w, b, y, mean, rstd)), rows, cols, dim or 0, eps)
     return y, mean, rstd
 
 
@@ -202,16 +193,11 @@ class _LayerNormAct(torch.autograd.Function):
         grad, c, w = grad.contiguous(), c.contiguous(), w.contiguous()
         gx = torch.empty_like(x)
         gc, gw, gb = (torch.empty(cols, dtype=x.dtype) for _ in range(3))
-        if dim is None:
-            with _labelled(EVENTS["mish"][1]):
-                failed = lib.ln_mish_backward(
-                    *map(_ptr, (grad, x, c, mean, rstd, w, b.contiguous(), gx, gw, gb, gc)), rows, cols
-                )
-        else:
-            with _labelled(EVENTS["simnorm"][1]):
-                failed = lib.ln_simnorm_backward(
-                    *map(_ptr, (grad, out[0], x, c, mean, rstd, w, gx, gw, gb, gc)), rows, cols, dim
-                )
+        y = out[0] if out else None
+        with _labelled(EVENTS["mish" if dim is None else "simnorm"][1]):
+            failed = lib.ln_act_backward(
+                *map(_ptr, (grad, y, x, c, mean, rstd, w, b.contiguous(), gx, gw, gb, gc)), rows, cols, dim or 0
+            )
         if failed:
             raise MemoryError(f"the fused LayerNorm block's backward could not allocate {5 * cols} floats per thread")
         return gx, gc, gw, gb, None, None
