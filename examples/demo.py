@@ -2,14 +2,14 @@
 
 A real run of the published algorithm at model size 1 with the paper's DMC radius
 (sam.rho=2.5e-5). One thing differs from the official schedule, and it is labelled: the *demo
-preset* seeds with 1000 random steps instead of max(1000, 5 x 500) = 2500, so that the return
-rises within 1500 steps: 1000 random ones, the 1000 pretraining updates, 500 planned ones. It
-evaluates once, at the end (one episode of MPPI costs about as much as 500 training steps'
-planning); the two random-action episodes are the return before learning. It then prints each
-episode's return and the evaluation. Threads follow the cores other processes leave free
-(threads=-1), so a busy machine slows it less.
+preset* seeds with one episode of random actions, 500 steps, instead of max(1000, 5 x 500) =
+2500, so that the return rises within 1000 steps: 500 random ones, the 500 pretraining updates,
+500 planned ones. It evaluates once, at the end (one episode of MPPI costs about as much as 500
+training steps' planning); the random-action episode is the return before learning. It then
+prints each episode's return and the evaluation. Threads follow the cores other processes leave
+free (threads=-1), so a busy machine slows it less.
 
-    python examples/demo.py [--steps 1500] [--run-dir runs/demo-...] [key=value ...]
+    python examples/demo.py [--steps 1000] [--run-dir runs/demo-...] [key=value ...]
 """
 
 from __future__ import annotations
@@ -27,9 +27,8 @@ DEMO_PRESET = {
     "task": "dmc/cartpole-swingup",
     "model_size": 1,
     "sam.rho": 2.5e-5,
-    "seed_steps": 1000,  # the demo preset's one change: official seeding would be 2500 steps
-    "eval_freq": 1500,  # evaluate at the end
-    "eval_first": False,  # the random seeding episodes show the return before learning
+    "seed_steps": 500,  # the demo preset's one change: official seeding would be 2500 steps
+    "eval_first": False,  # the random seeding episode shows the return before learning
     "eval_episodes": 1,
     "checkpoint_freq": 0,
     "threads": -1,
@@ -38,13 +37,20 @@ DEMO_PRESET = {
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=1500, help="environment steps")
+    parser.add_argument("--steps", type=int, default=1000, help="environment steps")
     parser.add_argument("--run-dir", type=Path, default=None, help="default: runs/demo-<date>-<time>")
     parser.add_argument("overrides", nargs="*", help="more key=value settings, as for flatwm train")
     args = parser.parse_args()
     run_dir = args.run_dir or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
     cfg = build(
-        TDMPC2Config, {**DEMO_PRESET, "steps": args.steps, "run_dir": str(run_dir), **parse_overrides(args.overrides)}
+        TDMPC2Config,
+        {
+            **DEMO_PRESET,
+            "steps": args.steps,
+            "eval_freq": args.steps,
+            "run_dir": str(run_dir),
+            **parse_overrides(args.overrides),
+        },
     )
     print(
         f"demo: TD-MPC2 + SAM (rho={cfg.sam.rho:g}, target={cfg.sam.target}) on {cfg.task}, {cfg.steps} steps -> {run_dir}"
