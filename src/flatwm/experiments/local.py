@@ -242,7 +242,8 @@ def _worker(run: Run, retries: int, send: Connection, supervisor: Connection, en
     """A worker process: dies with the supervisor, runs ``run``, sends back the outcome."""
     os.setpgrp()  # its own group: a terminal's Ctrl-C reaches the supervisor, which stops it
     _die_with(supervisor)
-    # the fork server's variables are those of when it started (multiprocessing sets sys.path)
+    # the fork server's variables are those of when it started (multiprocessing sets sys.path);
+    # only what torch read as it was imported there (OMP_*, MKL_*) stays as it was then
     os.environ.clear()
     os.environ.update(environ)
     send.send(execute(run, retries))
