@@ -5,8 +5,10 @@ cartpole-swingup and dog-run shapes (batch 256).
     python benchmarks/tdmpc2.py [--repeats 20]
 
 Per case the profiler's shares (matrix products, elementwise, other ops, outside ops), the ratio of
-the median time to the matrix-product FLOP floor at this machine's measured matmul rate, peak
-tensor memory, and SAM's extra time split into its ascent gradient, re-evaluation and the rest.
+the median time to the matrix-product FLOP floor at this machine's measured matmul rate, the
+number of ops it issues from Python and its ratio to that floor plus their dispatch cost (the
+least eager execution of that op sequence takes, measured in the same run), peak tensor memory,
+and SAM's extra time split into its ascent gradient, re-evaluation and the rest.
 """
 
 from __future__ import annotations
@@ -45,7 +47,8 @@ def main() -> None:
             print(
                 f"  {case}: matmul {s['matmul']:.0%}, elementwise {s['elementwise']:.0%}, other ops {s['other_ops']:.0%}, "
                 f"outside ops {s['outside_ops']:.0%}; {p[case]['over_floor']:.1f}x the FLOP floor; "
-                f"peak {p[case]['peak_mib']:.0f} MiB"
+                f"{p[case]['ops_issued']:.0f} ops issued, {p[case]['over_eager_floor']:.1f}x the FLOP floor + their "
+                f"dispatch ({p['op_overhead_s'] * 1e6:.1f} us an op); peak {p[case]['peak_mib']:.0f} MiB"
             )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2) + "\n")

@@ -142,6 +142,19 @@ def matmul_peak_gflops(device: torch.device, size: int = 1024, repeats: int = 5)
     return 2 * size**3 / best / 1e9
 
 
+def op_overhead_s(repeats: int = 20, calls: int = 1000) -> float:
+    """The median cost of one eager op too small to compute anything (an 8-element multiply):
+    Python binding and dispatch, what every op a case issues from Python pays at least."""
+    a, b = torch.randn(8), torch.randn(8)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(calls):
+            torch.mul(a, b)
+        times.append((time.perf_counter() - start) / calls)
+    return statistics.median(times)
+
+
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -188,6 +201,12 @@ def profile_case(fn: Callable[[], Any], device: torch.device, peak_gflops: float
         for e in sorted(events, key=lambda e: e.time_range.start):
             live += e.self_cpu_memory_usage
             peak = max(peak, live)
+    # ops issued from Python (an aten op not inside another): each pays the dispatch cost at least
+    issued = sum(
+        1
+        for e in events
+        if e.name.startswith("aten::") and (e.cpu_parent is None or not e.cpu_parent.name.startswith("aten::"))
+    )
     ranked = sorted(((us, n) for n, us in self_us.items() if not n.startswith(("sam/", "[memory]"))), reverse=True)
     floor = flops / (peak_gflops * 1e9)
     return {
@@ -196,6 +215,7 @@ def profile_case(fn: Callable[[], Any], device: torch.device, peak_gflops: float
         "top_ops": [[n, us / 1e6 / total_s] for us, n in ranked[:6]],
         "matmul_gflop": flops / 1e9,
         "flop_floor_s": floor,
+        "ops_issued": issued / calls,
         "sam_parts_s": sam_parts,
         "peak_mib": peak / 2**20,
     }
@@ -244,6 +264,13 @@ def bench_tdmpc2(
             profiles[name] = profile_case(fn, dev, peak)
             profiles[name]["over_floor"] = timed[name]["median_s"] / max(profiles[name]["flop_floor_s"], 1e-12)
         profiles["matmul_peak_gflops"] = peak
+        # FLOP floor + the ops' dispatch cost: what eager execution of the same op sequence costs
+        # at least, however fast each kernel
+        overhead = profiles["op_overhead_s"] = op_overhead_s()
+        for name in cases:
+            p = profiles[name]
+            p["dispatch_floor_s"] = p["ops_issued"] * overhead
+            p["over_eager_floor"] = timed[name]["median_s"] / max(p["flop_floor_s"] + p["dispatch_floor_s"], 1e-12)
         for mode in ("term", "full"):  # SAM's extra time: its labelled parts, and the rest (mostly its backward)
             extra = timed[f"update_{mode}"]["median_s"] - off
             labelled = profiles[f"update_{mode}"]["sam_parts_s"]

@@ -77,3 +77,4 @@ def test_bench_profile_counts_a_known_matrix_product() -> None:
     assert all(v >= 0 for v in result["shares"].values()) and sum(result["shares"].values()) >= 1 - 1e-9
     assert result["shares"]["matmul"] > 0 and result["shares"]["elementwise"] > 0
     assert result["top_ops"] and result["profiled_wall_s"] > 0 and result["peak_mib"] >= 0
+    assert result["ops_issued"] == 2  # aten::matmul (its aten::mm inside it is not counted) and aten::tanh
