@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from tiny import TINY_TDMPC2
+from tiny import TINY_TDMPC2, episodes_cut_at
 
 from flatwm.buffers import datasets
 from flatwm.cli import main
@@ -171,8 +171,10 @@ def test_a_replay_dataset_holds_an_online_runs_episodes_in_the_order_stored(tmp_
     from flatwm.train import checkpoint
     from flatwm.train.run import train
 
-    run = train(build(TDMPC2Config, {**TINY_TDMPC2, "task": TASK, "run_dir": str(tmp_path / "online"), "threads": 1}))
-    data = datasets.collect(TASK, tmp_path / "replay.pt", 1, behaviour="replay", source=str(run))
+    online = {**TINY_TDMPC2, "task": TASK, "run_dir": str(tmp_path / "online"), "threads": 1}
+    with episodes_cut_at("dmc", 100):  # two episodes: one of seeding, one planned
+        run = train(build(TDMPC2Config, {**online, "seed_steps": 100, "steps": 200, "eval_freq": 200}))
+        data = datasets.collect(TASK, tmp_path / "replay.pt", 1, behaviour="replay", source=str(run))
     stored = checkpoint.load(run / checkpoint.CHECKPOINT)["buffer"]["episodes"]
     assert len(data["episodes"]) == len(stored) >= 1 and "replay of the TD-MPC2 run" in data["behaviour"]
     for a, b in zip(data["episodes"], stored):
