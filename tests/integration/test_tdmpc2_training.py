@@ -1,9 +1,9 @@
 """TD-MPC2 trained for real on dm_control (and Gymnasium) at tiny sizes: files, determinism, resume.
 
 The tests about the training loop itself (determinism, resume) run on a Gymnasium Pendulum cut
-at 50-step episodes (tests/integration/tiny.py): its seeding and pretraining burst are a tenth of
-a dm_control task's. One dm_control run with SAM off serves the smoke test and the CLI's eval;
-in this module dm_control's episodes are cut at 100 steps (tiny.episodes_cut_at)."""
+at 50-step episodes (tests/integration/tiny.py). In this module dm_control's episodes are cut at
+100 steps (tiny.episodes_cut_at), a fifth of their full length, so its seeding and pretraining
+burst are too. One dm_control run with SAM off serves the smoke test and the CLI's eval."""
 
 from __future__ import annotations
 
