@@ -1,4 +1,5 @@
-"""Sweeps run for real: a tiny 2 x 2 grid through the local pool and through a local Ray.
+"""Sweeps run for real: a tiny 2 x 2 grid through the local pool (through a local Ray:
+test_sweep_ray.py, a module of its own so that pytest-xdist can run the two side by side).
 
 The good runs train on the 50-step Pendulum of tests/integration/tiny.py (imported by each worker
 through env.import=tiny): the sweep's machinery, not an environment, is under test here."""
@@ -7,7 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from pathlib import Path
 
 import pytest
@@ -24,7 +24,6 @@ from flatwm.train import checkpoint  # noqa: E402
 
 # 50 random steps, a burst of 50 updates, then 100 steps each with an update; a checkpoint at step 100
 TINY = {**TINY_SHORT, "eval_freq": 100, "eval_episodes": 1, "checkpoint_freq": 100}
-INTEGRATION = Path(__file__).resolve().parent  # where tiny.py is, for Ray's workers
 SPEC = {
     "name": "tiny",
     "agent": "tdmpc2",
@@ -99,27 +98,4 @@ def test_local_sweep_isolates_failures_skips_and_resumes(tmp_path: Path, monkeyp
     again = run_local(good, workers=1, threads_per_run=1)
     assert sorted(o.status for o in again) == ["complete", "skipped"]
     assert (interrupted.run_dir / "eval.csv").read_text().split("\n")[0] == stamp.split("\n")[0]
-    assert checkpoint.load(interrupted.run_dir / checkpoint.CHECKPOINT)["loop"]["complete"]
-
-
-def test_ray_sweep_isolates_failures_skips_and_resumes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    pytest.importorskip("ray")
-    from flatwm.experiments.ray import run_ray
-
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(INTEGRATION), os.environ.get("PYTHONPATH", "")]))
-    spec = {**SPEC, "overrides": {**TINY, "steps": 120, "eval_freq": 100}}
-    runs = expand(spec, tmp_path)
-    outcomes = run_ray(runs, threads_per_run=1, retries=0)
-    status = {o.run.id: o.status for o in outcomes}
-    good = [r for r in runs if r.task == SHORT_TASK]
-    assert [status[r.id] for r in good] == ["complete", "complete"]  # the failing runs stopped nothing
-    for r in runs:
-        if r.task == "dmc/no-such-task":
-            assert status[r.id] == "failed" and "unknown task" in (r.run_dir / "failure.txt").read_text()
-
-    # a run killed after its step-100 checkpoint; the second invocation resumes it, skips the other
-    interrupted = good[0]
-    interrupt_after_checkpoint(interrupted, monkeypatch, at_update=110)
-    again = {o.run.id: o.status for o in run_ray(good, threads_per_run=1)}
-    assert again == {good[0].id: "complete", good[1].id: "skipped"}
     assert checkpoint.load(interrupted.run_dir / checkpoint.CHECKPOINT)["loop"]["complete"]
