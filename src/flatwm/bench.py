@@ -146,13 +146,12 @@ def op_overhead_s(repeats: int = 20, calls: int = 1000) -> float:
     """The median cost of one eager op too small to compute anything (an 8-element multiply):
     Python binding and dispatch, what every op a case issues from Python pays at least."""
     a, b = torch.randn(8), torch.randn(8)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
+
+    def ops() -> None:
         for _ in range(calls):
             torch.mul(a, b)
-        times.append((time.perf_counter() - start) / calls)
-    return statistics.median(times)
+
+    return time_interleaved({"ops": ops}, repeats, warmup=1)["ops"]["median_s"] / calls
 
 
 def _sync(device: torch.device) -> None:
@@ -259,18 +258,16 @@ def bench_tdmpc2(
     off = timed["update_off"]["median_s"]
     profiles: dict[str, Any] = {}
     if profile:
-        peak = matmul_peak_gflops(dev)
-        for name, fn in cases.items():
-            profiles[name] = profile_case(fn, dev, peak)
-            profiles[name]["over_floor"] = timed[name]["median_s"] / max(profiles[name]["flop_floor_s"], 1e-12)
-        profiles["matmul_peak_gflops"] = peak
-        # FLOP floor + the ops' dispatch cost: what eager execution of the same op sequence costs
-        # at least, however fast each kernel
+        peak = profiles["matmul_peak_gflops"] = matmul_peak_gflops(dev)
         overhead = profiles["op_overhead_s"] = op_overhead_s()
-        for name in cases:
-            p = profiles[name]
+        for name, fn in cases.items():
+            p = profiles[name] = profile_case(fn, dev, peak)
+            median = timed[name]["median_s"]
+            p["over_floor"] = median / max(p["flop_floor_s"], 1e-12)
+            # FLOP floor + the ops' dispatch cost: what eager execution of the same op sequence
+            # costs at least, however fast each kernel
             p["dispatch_floor_s"] = p["ops_issued"] * overhead
-            p["over_eager_floor"] = timed[name]["median_s"] / max(p["flop_floor_s"] + p["dispatch_floor_s"], 1e-12)
+            p["over_eager_floor"] = median / max(p["flop_floor_s"] + p["dispatch_floor_s"], 1e-12)
         for mode in ("term", "full"):  # SAM's extra time: its labelled parts, and the rest (mostly its backward)
             extra = timed[f"update_{mode}"]["median_s"] - off
             labelled = profiles[f"update_{mode}"]["sam_parts_s"]
