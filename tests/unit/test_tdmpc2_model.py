@@ -204,6 +204,59 @@ def test_buffer_keeps_the_newest_entries_as_the_official_ring_and_round_trips() 
     assert len(buf) == 30 and buf.transitions == 30 and buf.sample(np.random.default_rng(0))["obs"].min() >= 1011
 
 
+def newest_entries_oracle(
+    lengths: list[int], capacity: int, span: int, batch: int, seed: int
+) -> dict[str, torch.Tensor]:
+    """The replay's draw written from its definition: the stream of every entry added, its newest
+    ``capacity`` entries grouped back into episodes, windows drawn with the same generator calls."""
+    stream = [(i, e) for i, n in enumerate(lengths) for e in episode(n, 1000.0 * i)["obs"][:, 0].tolist()]
+    kept = stream[-capacity:]
+    groups = [[obs for j, obs in kept if j == i] for i in sorted({j for j, _ in kept})]
+    sizes = np.array([len(g) for g in groups])
+    g = np.random.default_rng(seed)
+    drawable = np.flatnonzero(sizes >= span)
+    which = drawable[g.integers(0, drawable.size, size=batch)]
+    starts = g.integers(0, sizes[which] - span + 1)
+    obs = torch.tensor([[groups[w][s + t] for w, s in zip(which, starts)] for t in range(span)])
+    return {"obs": obs, "reward": obs[1:]}
+
+
+@pytest.mark.parametrize(
+    "lengths,capacity",
+    [([10, 3, 25, 7, 1, 40], 50), ([5, 5, 5], 100), ([12, 60, 9], 31), ([30, 2, 2, 30], 33)],
+)
+def test_buffer_ring_draws_what_the_definition_draws(lengths: list[int], capacity: int) -> None:
+    # overwritten heads, episodes shorter than a window, one longer than the ring, wrap-around
+    buf = EpisodeBuffer(capacity=capacity, horizon=3, batch_size=257)
+    for i, n in enumerate(lengths):
+        buf.add(episode(n, 1000.0 * i))
+    clone = EpisodeBuffer(capacity=capacity, horizon=3, batch_size=257)
+    clone.load_state_dict(buf.state_dict())
+    for replay in (buf, clone):
+        for seed in range(3):
+            ours, oracle = (
+                replay.sample(np.random.default_rng(seed)),
+                newest_entries_oracle(lengths, capacity, 4, 257, seed),
+            )
+            assert torch.equal(ours["obs"][:, :, 0], oracle["obs"]) and torch.equal(ours["obs"][:, :, 1], oracle["obs"])
+            assert torch.equal(ours["reward"][..., 0], oracle["reward"]) and torch.equal(
+                ours["action"][..., 0], oracle["reward"]
+            )
+    assert [ep["obs"].shape[0] for ep in clone.state_dict()["episodes"]] == [
+        ep["obs"].shape[0] for ep in buf.state_dict()["episodes"]
+    ]
+
+
+def test_buffer_refuses_an_episode_unlike_the_stored_ones() -> None:
+    buf = EpisodeBuffer(capacity=100, horizon=3, batch_size=8)
+    buf.add(episode(10, 0.0))
+    with pytest.raises(
+        ValueError, match=r"'obs': \(\(3,\), torch.float32\)\} differ from the stored \{'obs': \(\(2,\)"
+    ):
+        buf.add(episode(10, 100.0, obs_dim=3))
+    assert len(buf) == 11  # nothing stored was lost
+
+
 def test_buffer_draws_an_episode_uniformly_then_a_start_within_it() -> None:
     # the official SliceSampler: episodes of 20 and 1000 steps are drawn half of the time each
     # (uniformly over all windows the short one would get 17 of 1014 windows: 1.7%)
@@ -279,3 +332,25 @@ def test_env_registry_names_bad_tasks_and_missing_extras(monkeypatch: pytest.Mon
     monkeypatch.setitem(registry.SUITES, "fake", registry.Suite("flatwm.envs._not_installed", "fakeextra", "a suite"))
     with pytest.raises(ImportError, match=r"pip install 'flatwm\[fakeextra\]'"):
         registry.make("fake/task", 0)
+
+
+def test_heads_on_a_fixed_latent_equal_the_heads_on_the_concatenation() -> None:
+    # the policy update's detached Q: z's share of the first layer is formed outside the graph
+    torch.manual_seed(0)
+    model = TDMPC2WorldModel(WorldModelDims(5, 3, **MODEL_SIZES[1])).double().train()  # dropout on
+    for p in model.Qs.parameters():
+        p.data.normal_(0, 0.1)
+        p.requires_grad_(False)
+    z, a = torch.randn(4, 16, 128, dtype=torch.float64), torch.randn(4, 16, 3, dtype=torch.float64)
+    outs, grads = [], []
+    for fixed in (True, False):
+        act = a.clone().requires_grad_()
+        torch.manual_seed(1)  # the same dropout masks
+        out = model.Qs.of_fixed_latent(z, act, [1, 0]) if fixed else model.Qs(torch.cat([z, act], -1), [1, 0])
+        out.square().sum().backward()
+        outs.append(out.detach())
+        grads.append(act.grad)
+    assert outs[0].shape == (2, 4, 16, model.dims.num_bins)
+    torch.testing.assert_close(outs[0], outs[1], rtol=1e-13, atol=1e-13)
+    torch.testing.assert_close(grads[0], grads[1], rtol=1e-12, atol=1e-13)
+    assert grads[0].abs().max() > 1e-3

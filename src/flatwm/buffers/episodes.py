@@ -42,7 +42,12 @@ class EpisodeBuffer:
         if capacity < horizon + 1:
             raise ValueError(f"buffer capacity {capacity} is smaller than one window of horizon + 1 = {horizon + 1}")
         self.capacity, self.horizon, self.batch_size = capacity, horizon, batch_size
-        self._episodes: deque[dict[str, Tensor]] = deque()
+        # The entries live in one ring per key, allocated at the first episode (its shapes and
+        # dtypes), each episode a (ring position of its first entry, length) span: a batch is then
+        # one index_select per key, where a slice and a stack per window took 4-7 ms an update.
+        self._ring: dict[str, Tensor] = {}
+        self._spans: deque[tuple[int, int]] = deque()
+        self._write = 0  # the ring position of the next entry
         self._entries = 0
         self._head_cut = False  # whether the oldest episode has lost its first entries (its reset among them)
         self.num_episodes = 0  # ever added
@@ -54,7 +59,7 @@ class EpisodeBuffer:
     @property
     def transitions(self) -> int:
         """Transitions stored now (the entries less the reset entries still stored)."""
-        return self._entries - len(self._episodes) + int(self._head_cut)
+        return self._entries - len(self._spans) + int(self._head_cut)
 
     def add(self, episode: dict[str, Tensor]) -> None:
         missing = [k for k in KEYS if k not in episode]
@@ -65,28 +70,49 @@ class EpisodeBuffer:
             raise ValueError(f"episode fields differ in length: { {k: episode[k].shape[0] for k in KEYS} }")
         if length < 1:
             raise ValueError("an episode needs at least its reset entry, got 0 entries")
-        self._episodes.append({k: episode[k].detach().cpu() for k in KEYS})
+        if self._ring:
+            wrong = {
+                k: (tuple(episode[k].shape[1:]), episode[k].dtype)
+                for k in KEYS
+                if (episode[k].shape[1:], episode[k].dtype) != (self._ring[k].shape[1:], self._ring[k].dtype)
+            }
+            if wrong:
+                stored = {k: (tuple(self._ring[k].shape[1:]), self._ring[k].dtype) for k in wrong}
+                raise ValueError(f"episode fields' (shape, dtype) per entry {wrong} differ from the stored {stored}")
+        else:
+            self._ring = {k: torch.empty((self.capacity, *episode[k].shape[1:]), dtype=episode[k].dtype) for k in KEYS}
+        kept = min(length, self.capacity)  # of an episode longer than the ring only its newest entries remain
+        where = self._positions(self._write, kept)
+        for k in KEYS:
+            self._ring[k].index_copy_(0, where, episode[k].detach().cpu()[length - kept :])
+        # an episode's entry j sits at ring position (first + j) % capacity; entries of it never
+        # written are the ones the cut below drops at once
+        self._spans.append(((self._write - (length - kept)) % self.capacity, length))
+        self._write = (self._write + kept) % self.capacity
         self._entries += length
         self.num_episodes += 1
         excess = self._entries - self.capacity
-        while excess > 0:  # overwrite the oldest entries
-            oldest = self._episodes[0]
-            cut = min(excess, oldest["obs"].shape[0])
-            if cut == oldest["obs"].shape[0]:
-                self._episodes.popleft()
+        while excess > 0:  # the oldest entries are overwritten
+            start, size = self._spans[0]
+            cut = min(excess, size)
+            if cut == size:
+                self._spans.popleft()
                 self._head_cut = False
-            else:  # a copy, so the dropped entries are freed
-                self._episodes[0] = {k: v[cut:].clone() for k, v in oldest.items()}
+            else:
+                self._spans[0] = ((start + cut) % self.capacity, size - cut)
                 self._head_cut = True
             self._entries -= cut
             excess -= cut
 
+    def _positions(self, start: int, count: int) -> Tensor:
+        return (start + torch.arange(count)) % self.capacity
+
     def sample(self, generator: np.random.Generator) -> dict[str, Tensor]:
         """``obs`` (H+1, B, O); ``action`` (H, B, A), ``reward`` and ``terminated`` (H, B, 1)."""
-        if not self._episodes:
+        if not self._spans:
             raise RuntimeError("cannot sample from an empty replay buffer")
         span = self.horizon + 1
-        lengths = np.array([ep["obs"].shape[0] for ep in self._episodes])
+        firsts, lengths = (np.array(column) for column in zip(*self._spans))
         drawable = np.flatnonzero(lengths >= span)
         if not drawable.size:
             raise RuntimeError(
@@ -94,18 +120,36 @@ class EpisodeBuffer:
             )
         which = drawable[generator.integers(0, drawable.size, size=self.batch_size)]
         starts = generator.integers(0, lengths[which] - span + 1)
-        return stack_windows([(self._episodes[e], s) for e, s in zip(which, starts)], span)
+        # time-major ring positions: row t holds each window's entry t
+        where = (torch.from_numpy(firsts[which] + starts)[None, :] + torch.arange(span)[:, None]) % self.capacity
+        out = {
+            k: self._ring[k].index_select(0, where.reshape(-1)).view(span, self.batch_size, *self._ring[k].shape[1:])
+            for k in KEYS
+        }
+        return {
+            "obs": out["obs"],
+            "action": out["action"][1:],
+            "reward": out["reward"][1:].unsqueeze(-1),
+            "terminated": out["terminated"][1:].unsqueeze(-1),
+        }
+
+    def episodes(self) -> list[dict[str, Tensor]]:
+        """The stored episodes, oldest first, as copies (the oldest without the entries overwritten)."""
+        return [{k: self._ring[k][self._positions(start, size)] for k in KEYS} for start, size in self._spans]
 
     def state_dict(self) -> dict[str, Any]:
         return {
-            "episodes": list(self._episodes),
+            "episodes": self.episodes(),
             "num_episodes": self.num_episodes,
             "capacity": self.capacity,
             "head_cut": self._head_cut,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self._episodes = deque(state["episodes"])
-        self._entries = sum(ep["obs"].shape[0] for ep in self._episodes)
+        self._ring, self._spans, self._write, self._entries = {}, deque(), 0, 0
+        for episode in state["episodes"]:
+            self.add(episode)
         self.num_episodes = int(state["num_episodes"])
-        self._head_cut = bool(state.get("head_cut", False))  # checkpoints before the ring kept whole episodes
+        self._head_cut = self._head_cut or bool(
+            state.get("head_cut", False)
+        )  # checkpoints before the ring kept whole episodes

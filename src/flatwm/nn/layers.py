@@ -187,16 +187,23 @@ class NormedLinear(nn.Linear):
         self.dropout = Dropout(dropout) if dropout else None
 
     def forward(self, x: Tensor) -> Tensor:
-        if type(self.act) in (Mish, SimNorm):  # one fused pass on the CPU (flatwm.nn.cpu_kernels)
-            dim = self.act.dim if isinstance(self.act, SimNorm) else None
-            if self.dropout is None:
-                return linear_layer_norm_act(x, self.weight, self.bias, self.ln.weight, self.ln.bias, self.ln.eps, dim)
-            x = self.dropout(super().forward(x))
-            return layer_norm_act(x, self.ln.weight, self.ln.bias, self.ln.eps, dim)
-        x = super().forward(x)
+        if self.dropout is None and type(self.act) in (Mish, SimNorm):  # the bias too in the fused pass
+            return linear_layer_norm_act(
+                x, self.weight, self.bias, self.ln.weight, self.ln.bias, self.ln.eps, self._group()
+            )
+        return self.normalise(super().forward(x))
+
+    def normalise(self, h: Tensor) -> Tensor:
+        """Dropout, LayerNorm and the activation of ``h``, the Linear part's output."""
         if self.dropout is not None:
-            x = self.dropout(x)
-        return self.act(self.ln(x))
+            h = self.dropout(h)
+        if type(self.act) in (Mish, SimNorm):  # one fused pass on the CPU (flatwm.nn.cpu_kernels)
+            return layer_norm_act(h, self.ln.weight, self.ln.bias, self.ln.eps, self._group())
+        return self.act(self.ln(h))
+
+    def _group(self) -> int | None:
+        """The fused block's SimNorm group size; None for Mish."""
+        return self.act.dim if isinstance(self.act, SimNorm) else None
 
 
 def mlp(

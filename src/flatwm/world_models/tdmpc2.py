@@ -18,6 +18,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.func import functional_call
 
@@ -79,6 +80,22 @@ class QEnsemble(nn.Module):
             prefix = f"heads.{i}."
             own = {k[len(prefix) :]: v for k, v in params.items() if k.startswith(prefix)}
             outs.append(_call(self.heads[i], own or None, x))
+        return torch.stack(outs)
+
+    def of_fixed_latent(self, z: Tensor, a: Tensor, idx: Sequence[int]) -> Tensor:
+        """The heads ``idx`` at ``[z, a]`` where only ``a`` takes a gradient (the policy update's
+        detached heads on detached latents): z's share of the first layer is formed outside the
+        graph, so the backward forms dL/da alone rather than dL/d[z, a] and discarding dL/dz."""
+        latent = z.shape[-1]
+        outs = []
+        for i in idx:
+            first, rest = self.heads[i][0], self.heads[i][1:]
+            with torch.no_grad():
+                fixed = F.linear(z, first.weight[:, :latent], first.bias)
+            h = torch.addmm(
+                fixed.reshape(-1, fixed.shape[-1]), a.reshape(-1, a.shape[-1]), first.weight[:, latent:].t()
+            )
+            outs.append(rest(first.normalise(h.view(fixed.shape))))
         return torch.stack(outs)
 
 
@@ -204,9 +221,8 @@ class TDMPC2WorldModel(nn.Module):
         ``target`` uses the EMA heads; ``detach`` uses the live weights without letting gradients
         into them (for the policy update).
         """
-        za = torch.cat([z, a], -1)
         if target:
-            return self.target_Qs(za, heads)
+            return self.target_Qs(torch.cat([z, a], -1), heads)
         if detach:
             # as official (track_q_grad): the live heads with their weights' gradients switched off
             # while the graph is built, cheaper than a functional call on detached copies
@@ -214,11 +230,13 @@ class TDMPC2WorldModel(nn.Module):
             try:
                 for p, _ in flags:
                     p.requires_grad_(False)
-                return self.Qs(za, heads)
+                if not z.requires_grad:
+                    return self.Qs.of_fixed_latent(z, a, range(len(self.Qs)) if heads is None else heads)
+                return self.Qs(torch.cat([z, a], -1), heads)
             finally:
                 for p, flag in flags:
                     p.requires_grad_(flag)
-        return self.Qs(za, heads, params)
+        return self.Qs(torch.cat([z, a], -1), heads, params)
 
     def Q_value(self, z: Tensor, a: Tensor, heads: Sequence[int], reduce: str, **kwargs: bool) -> Tensor:
         """Scalar values of two heads combined by ``reduce`` ('min' or 'avg')."""
