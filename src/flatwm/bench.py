@@ -254,6 +254,7 @@ def bench_tdmpc2(
         f"update_{k}": (lambda a=a: a.update(buffer.sample(rng))) for k, a in agents.items()
     }
     cases["act"] = lambda: plain.act(obs, t0=False, eval_mode=False)
+    cases["replay_sample"] = lambda: buffer.sample(rng)  # the batch each update above also draws
     timed = time_interleaved(cases, repeats, warmup)
     off = timed["update_off"]["median_s"]
     profiles: dict[str, Any] = {}

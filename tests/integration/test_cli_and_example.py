@@ -50,7 +50,7 @@ def test_bench_command_writes_its_json(tmp_path: Path) -> None:
     import json
 
     result = json.loads(out.read_text())
-    assert set(result["timings"]) == {"update_off", "update_term", "update_full", "act"}
+    assert set(result["timings"]) == {"update_off", "update_term", "update_full", "act", "replay_sample"}
     assert all(t["n"] == 1 and t["median_s"] > 0 for t in result["timings"].values())
     assert result["parameters"] == 1_198_257 and result["term_over_off"] > 0 and result["threads"] == 1
     assert result["profiles"] == {} and result["repeats"] == 1
