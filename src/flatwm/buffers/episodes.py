@@ -150,5 +150,5 @@ class EpisodeBuffer:
         for episode in state["episodes"]:
             self.add(episode)
         self.num_episodes = int(state["num_episodes"])
-        # checkpoints from before the ring was cut kept whole episodes, and hold no head_cut
+        # checkpoints older than the head cut hold no head_cut: their episodes are all whole
         self._head_cut = self._head_cut or bool(state.get("head_cut", False))
