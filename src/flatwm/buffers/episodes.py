@@ -28,12 +28,16 @@ def stack_windows(windows: Sequence[tuple[dict[str, Tensor], int]], span: int) -
     """Windows of ``span`` entries, each (episode, start), as the time-major batch an update takes:
     ``obs`` (span, B, O); ``action`` (span - 1, B, A), ``reward`` and ``terminated`` (span - 1, B, 1),
     an entry's action and reward being those that led to it (the first entry's are dropped)."""
-    out = {k: torch.stack([ep[k][s : s + span] for ep, s in windows], 1) for k in KEYS}
+    return _as_batch({k: torch.stack([ep[k][s : s + span] for ep, s in windows], 1) for k in KEYS})
+
+
+def _as_batch(entries: dict[str, Tensor]) -> dict[str, Tensor]:
+    """Time-major entries (span, B, ...) per key as the batch an update takes (stack_windows)."""
     return {
-        "obs": out["obs"],
-        "action": out["action"][1:],
-        "reward": out["reward"][1:].unsqueeze(-1),
-        "terminated": out["terminated"][1:].unsqueeze(-1),
+        "obs": entries["obs"],
+        "action": entries["action"][1:],
+        "reward": entries["reward"][1:].unsqueeze(-1),
+        "terminated": entries["terminated"][1:].unsqueeze(-1),
     }
 
 
@@ -122,16 +126,12 @@ class EpisodeBuffer:
         starts = generator.integers(0, lengths[which] - span + 1)
         # time-major ring positions: row t holds each window's entry t
         where = (torch.from_numpy(firsts[which] + starts)[None, :] + torch.arange(span)[:, None]) % self.capacity
-        out = {
-            k: self._ring[k].index_select(0, where.reshape(-1)).view(span, self.batch_size, *self._ring[k].shape[1:])
-            for k in KEYS
-        }
-        return {
-            "obs": out["obs"],
-            "action": out["action"][1:],
-            "reward": out["reward"][1:].unsqueeze(-1),
-            "terminated": out["terminated"][1:].unsqueeze(-1),
-        }
+        return _as_batch(
+            {
+                k: ring.index_select(0, where.reshape(-1)).view(span, self.batch_size, *ring.shape[1:])
+                for k, ring in self._ring.items()
+            }
+        )
 
     def episodes(self) -> list[dict[str, Tensor]]:
         """The stored episodes, oldest first, as copies (the oldest without the entries overwritten)."""
