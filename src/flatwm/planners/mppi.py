@@ -36,17 +36,25 @@ def two_heads(num_q: int, generator: torch.Generator | None = None) -> list[int]
 def rollout(wm: TDMPC2WorldModel, z: Tensor, actions: Tensor, discount: float) -> tuple[Tensor, Tensor, Tensor]:
     """The discounted predicted rewards of ``actions`` (H, N, A) from ``z`` (N, L), the
     still-alive mask (1 without a termination head) and the final latents: (N, 1), (N, 1), (N, L)."""
-    ret = torch.zeros(z.shape[0], 1, dtype=z.dtype, device=z.device)
+    h, n = actions.shape[0], z.shape[0]
+    latents = [z]
+    for t in range(h):
+        latents.append(wm.next(latents[-1], actions[t]))
+    # Only the dynamics chain is sequential: the rewards (and terminations) of all H steps are
+    # predicted in one batch of H N rows, the same numbers as step by step in fewer, larger products.
+    reward = wm.two_hot.decode(wm.reward(torch.cat(latents[:-1]), actions.reshape(h * n, -1))).view(h, n, 1)
+    ret = torch.zeros(n, 1, dtype=z.dtype, device=z.device)
     alive = torch.ones_like(ret)
+    survives = None
+    if wm.termination_head is not None:
+        survives = (torch.sigmoid(wm.termination(torch.cat(latents[1:]))) <= 0.5).to(ret).view(h, n, 1)
     scale = 1.0
-    for t in range(actions.shape[0]):
-        reward = wm.two_hot.decode(wm.reward(z, actions[t]))
-        z = wm.next(z, actions[t])
-        ret = ret + scale * alive * reward
+    for t in range(h):
+        ret = ret + scale * alive * reward[t]
         scale *= discount
-        if wm.termination_head is not None:
-            alive = alive * (torch.sigmoid(wm.termination(z)) <= 0.5).to(alive)
-    return ret, alive, z
+        if survives is not None:
+            alive = alive * survives[t]
+    return ret, alive, latents[-1]
 
 
 @torch.no_grad()
