@@ -217,7 +217,7 @@ def cmd_bench(overrides: Sequence[str]) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from flatwm.experiments import expand, load_spec
-    from flatwm.experiments.local import default_workers, examine, progress_table, run_local, summary
+    from flatwm.experiments.local import default_workers, progress_table, run_local, state_of, summary
     from flatwm.experiments.spec import check_tasks
 
     spec = load_spec(Path(args.spec))
@@ -227,7 +227,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.dry_run:  # reads the run directories, writes nothing
         print(f"{len(runs)} runs of sweep {spec['name']!r} under {Path(args.out) / str(spec['name'])}:")
         for r in runs:
-            state, why = examine(r.run_dir)
+            state, why = state_of(r)
+            if state == "new" and r.continues is not None:
+                why = f"starts from the matching run under {r.continues}"
             print(f"  {r.id}  {state:10s}  {r.label()}{'  (' + why + ')' if why else ''}")
         return 0
     workers = args.workers or default_workers(args.threads)

@@ -225,6 +225,12 @@ class RunConfig:
     # the suites (task prefixes) the agent can train on
     SUITES: ClassVar[tuple[str, ...]] = ()
 
+    @classmethod
+    def defaults(cls) -> dict[str, Any]:
+        """The config every key of which is at its default, as :func:`to_dict` gives it (what a
+        run had for a key its saved config lacks, the key having come into flatwm later)."""
+        return to_dict(cls())
+
     def __post_init__(self) -> None:
         check_ranges(
             self,

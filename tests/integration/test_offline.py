@@ -165,6 +165,58 @@ def test_the_sweep_engine_runs_an_offline_grid_and_counts_a_run_with_its_results
         expand({**spec, "command": "ofline"}, tmp_path)
 
 
+def test_a_spec_that_continues_another_goes_on_from_its_checkpoints_as_one_longer_run(
+    data_dir: Path, tmp_path: Path
+) -> None:
+    from flatwm.experiments.local import run_local, state_of
+    from flatwm.experiments.spec import expand
+
+    base = {"command": "offline", "tasks": [TASK], "seeds": [1], "grid": {"sam.rho": [1e-2]}}
+    settings = {**TINY, **MEASURE, "data_dir": str(data_dir)}
+    (short,) = expand({**base, "name": "short", "overrides": {**settings, "updates": 3}}, tmp_path)
+    (fresh,) = expand({**base, "name": "fresh", "overrides": {**settings, "updates": 6}}, tmp_path)
+    (longer,) = expand(
+        {**base, "name": "longer", "continues": "short", "overrides": {**settings, "updates": 6}}, tmp_path
+    )
+    assert [o.status for o in run_local([short, fresh], threads_per_run=1, workers=1)] == ["complete"] * 2
+    assert state_of(longer)[0] == "new" and longer.continues == short.run_dir.parent
+    assert run_local([longer], threads_per_run=1, workers=1)[0].status == "complete"
+
+    def rows(run_dir: Path) -> list[dict[str, str]]:
+        return list(csv.DictReader((run_dir / LOG).open()))
+
+    went_on, whole, first = rows(longer.run_dir), rows(fresh.run_dir), rows(short.run_dir)
+    assert [int(r["update"]) for r in went_on] == [0, 3, 6]
+    for a, b in zip(went_on, whole):  # one run of 6 updates; it also kept the curvature measured at 3
+        assert {k: a[k] for k, v in b.items() if v and k != "update_seconds"} == {
+            k: v for k, v in b.items() if v and k != "update_seconds"
+        }
+    assert went_on[1]["train_lambda_max"] == first[1]["train_lambda_max"] != ""
+    a = torch.load(longer.run_dir / "checkpoint.pt", weights_only=False)["agent"]["model"]
+    b = torch.load(fresh.run_dir / "checkpoint.pt", weights_only=False)["agent"]["model"]
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0)
+    meta = json.loads((longer.run_dir / "meta.json").read_text())
+    assert meta["continues"] == str(short.run_dir) and meta["extended"][0]["from_update"] == 3
+    assert json.loads((longer.run_dir / "config.json").read_text())["updates"] == 6
+    assert json.loads((longer.run_dir / FINAL).read_text())["updates"] == 6
+    assert rows(short.run_dir) == first  # the run it started from is untouched
+
+    # a resumed run may raise its budget, nothing else
+    with pytest.raises(ValueError, match="updates=2 is below the 6 updates the checkpoint has made"):
+        train_offline(offline_cfg(data_dir, longer.run_dir, **{"sam.rho": 1e-2, "updates": 2, "resume": True}))
+    with pytest.raises(ValueError, match="differs from the checkpoint's: {'lr'"):
+        train_offline(offline_cfg(data_dir, longer.run_dir, **{"sam.rho": 1e-2, "lr": 1e-3, "resume": True}))
+    # a spec whose runs match none of the one it continues: the run fails, saying so
+    (other,) = expand(
+        {**base, "name": "other", "continues": "short", "overrides": {**settings, "updates": 6, "lr": 1e-3}}, tmp_path
+    )
+    outcome = run_local([other], threads_per_run=1, workers=1)[0]
+    assert outcome.status == "failed" and "no run there has its config with updates <= 6" in outcome.error
+    with pytest.raises(ValueError, match="continues: applies to offline specs"):
+        expand({**base, "command": "train", "name": "t", "continues": "short", "overrides": {}}, tmp_path)
+
+
 @pytest.mark.slow  # an online run first; the default suite covers collect's other behaviours
 def test_a_replay_dataset_holds_an_online_runs_episodes_in_the_order_stored(tmp_path: Path) -> None:
     from flatwm.agents.tdmpc2 import TDMPC2Config

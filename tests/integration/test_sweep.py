@@ -53,7 +53,7 @@ def interrupt_after_checkpoint(run: Run, monkeypatch: pytest.MonkeyPatch, at_upd
     with pytest.raises(KeyboardInterrupt):
         execute(dataclasses.replace(run, overrides={**run.overrides, "threads": 1}), 0)
     monkeypatch.setattr(TDMPC2Agent, "update", original)
-    assert run_state(run.run_dir) == "resumable"
+    assert run_state(run) == "resumable"
 
 
 def test_local_sweep_isolates_failures_skips_and_resumes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -85,7 +85,7 @@ def test_local_sweep_isolates_failures_skips_and_resumes(tmp_path: Path, monkeyp
         if r.task == "dmc/no-such-task":
             assert "unknown task 'dmc/no-such-task'" in (r.run_dir / "failure.txt").read_text()
         else:
-            assert run_state(r.run_dir) == "complete" and (r.run_dir / "eval.csv").exists()
+            assert run_state(r) == "complete" and (r.run_dir / "eval.csv").exists()
     status = json.loads((tmp_path / "tiny" / "status.json").read_text())
     assert sorted(s["status"] for s in status) == ["complete", "complete", "failed", "failed"]
     assert len(seen) == 4

@@ -23,6 +23,7 @@ import json
 import multiprocessing as mp
 import os
 import pickle
+import shutil
 import signal
 import threading
 import time
@@ -36,7 +37,7 @@ from multiprocessing.connection import wait as wait_any
 from pathlib import Path
 from typing import Any
 
-from flatwm.experiments.spec import Run
+from flatwm.experiments.spec import Run, continued_run
 from flatwm.train import checkpoint
 from flatwm.train.lock import LOCK, run_lock_held
 from flatwm.train.offline import FINAL
@@ -60,10 +61,11 @@ class Outcome:
     attempts: int = 0
 
 
-def examine(run_dir: Path) -> tuple[str, str]:
+def examine(run_dir: Path, updates: int | None = None) -> tuple[str, str]:
     """The run's state and, for a run that must not be started, why: ``complete``,
     ``resumable`` (a checkpoint to continue from), ``failed``, ``new``, ``locked`` (another
-    process holds its lock) or ``unreadable`` (a checkpoint that cannot be loaded; kept)."""
+    process holds its lock) or ``unreadable`` (a checkpoint that cannot be loaded; kept).
+    ``updates``: an offline run's budget, which a finished checkpoint with fewer has not met."""
     if run_lock_held(run_dir):
         return "locked", f"another process holds {run_dir / LOCK}"
     path = run_dir / checkpoint.CHECKPOINT
@@ -71,7 +73,9 @@ def examine(run_dir: Path) -> tuple[str, str]:
         return "complete", ""  # an offline run kept without its checkpoint (a committed study)
     if path.exists():
         try:
-            return ("complete" if checkpoint.load(path, mmap=True)["loop"]["complete"] else "resumable"), ""
+            loop = checkpoint.load(path, mmap=True)["loop"]
+            done = loop["complete"] and (updates is None or int(loop["update"]) >= updates)
+            return ("complete" if done else "resumable"), ""
         except UNREADABLE as err:
             return "unreadable", f"{unreadable(path, err)} (kept: move or delete it to run again)"
     return ("failed" if (run_dir / "failure.txt").exists() else "new"), ""
@@ -82,8 +86,31 @@ def unreadable(path: Path, err: BaseException) -> str:
     return f"unreadable checkpoint {path}: {(str(err).strip().splitlines() or [type(err).__name__])[0]}"
 
 
-def run_state(run_dir: Path) -> str:
-    return examine(run_dir)[0]
+def run_state(run: Run) -> str:
+    return state_of(run)[0]
+
+
+def state_of(run: Run) -> tuple[str, str]:
+    """:func:`examine` of the run's directory, with an offline run's budget."""
+    return examine(run.run_dir, run.budget() if run.command == "offline" else None)
+
+
+def start_from(run: Run) -> None:
+    """Copy into the run's directory the files of the run it continues (``continued_run``),
+    the checkpoint last, so that it resumes from there; its meta.json says from where."""
+    source = continued_run(run)
+    run.run_dir.mkdir(parents=True, exist_ok=True)
+    skip = {LOCK, "failure.txt", checkpoint.CHECKPOINT}
+    for path in sorted(source.iterdir()):
+        if path.is_file() and path.name not in skip:
+            shutil.copy2(path, run.run_dir / path.name)
+    meta_path = run.run_dir / "meta.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    meta["continues"] = str(source)
+    meta_path.write_text(json.dumps(meta, indent=2, default=str) + "\n")
+    partial = run.run_dir / (checkpoint.CHECKPOINT + ".partial")
+    shutil.copy2(source / checkpoint.CHECKPOINT, partial)
+    partial.replace(run.run_dir / checkpoint.CHECKPOINT)  # a copy cut short leaves no checkpoint
 
 
 def execute(run: Run, retries: int) -> Outcome:
@@ -94,16 +121,19 @@ def execute(run: Run, retries: int) -> Outcome:
     start = time.perf_counter()
     error = ""
     for attempt in range(retries + 1):
-        state, why = examine(run.run_dir)
+        state, why = state_of(run)
         if state == "complete":
             return Outcome(run, "complete", time.perf_counter() - start, attempts=attempt)
         if state in BLOCKED:
             return Outcome(run, BLOCKED[state], time.perf_counter() - start, error=why, attempts=attempt)
         cfg = run.config()
-        cfg.resume = state == "resumable"
         if state in ("new", "failed") and run.run_dir.exists():
             clear_run_files(run.run_dir)  # it died before its first checkpoint: nothing to resume
         try:
+            if state in ("new", "failed") and run.continues is not None:
+                start_from(run)
+                state = "resumable"
+            cfg.resume = state == "resumable"
             (train_offline if run.command == "offline" else train)(cfg)
         except Exception:  # noqa: BLE001 - isolate the run, record why, let the others go on
             error = traceback.format_exc()
@@ -177,7 +207,7 @@ def run_local(
         while (queue or live) and not stopped:
             while queue and len(live) < workers and not stopped:
                 run = queue.popleft()
-                state, why = examine(run.run_dir)  # again: another process may have taken it since
+                state, why = state_of(run)  # again: another process may have taken it since
                 if state in BLOCKED:
                     finish(Outcome(run, BLOCKED[state], error=why))
                     continue
@@ -311,7 +341,7 @@ def split_done(runs: list[Run], report: Callable[[Outcome, int, int], None] | No
     complete run, ``locked`` or ``attention`` for one that must not be started."""
     todo, done = [], []
     for r in runs:
-        state, why = examine(r.run_dir)
+        state, why = state_of(r)
         if state == "complete":
             done.append(Outcome(r, "skipped"))
         elif state in BLOCKED:
@@ -369,7 +399,7 @@ def write_summary(runs: list[Run], outcomes: list[Outcome]) -> None:
                 "id": r.id,
                 "label": r.label(),
                 "run_dir": str(r.run_dir),
-                "status": o.status if o else run_state(r.run_dir),
+                "status": o.status if o else run_state(r),
                 "seconds": o.seconds if o else None,
                 "error": (o.error.strip().splitlines() or [""])[-1] if o and o.error else "",
             }

@@ -10,10 +10,16 @@
       - {name: tdmpc2_sam, overrides: {sam.rho: 2.5e-5}}
     grid: {model_size: [1]}         # optional: the product over any keys
     overrides: {steps: 20000}       # the budget, for every run
+    continues: offline              # optional, offline specs: start each run from the matching
+                                    # run of this spec (same --out) with a smaller budget
 
 A run's id is a hash of its resolved config (less the keys that do not change its result:
 where it writes, devices, threads, progress, resume), so the same run gets the same id
 whatever the spec's order, and a changed setting gets a new one.
+
+With ``continues: <spec name>`` an offline spec raises another's budget without redoing it: a run
+not yet started begins as a copy of the run of that spec whose config is its own but for fewer
+``updates`` (its checkpoint included), and goes on from there (``flatwm.train.offline``).
 """
 
 from __future__ import annotations
@@ -46,7 +52,7 @@ NOT_IN_ID = (
     "exp_name",
     "save_video",
 )
-SPEC_KEYS = {"name", "command", "agent", "tasks", "seeds", "variants", "grid", "overrides"}
+SPEC_KEYS = {"name", "command", "agent", "tasks", "seeds", "variants", "grid", "overrides", "continues"}
 # what a run of the spec is: online training (``flatwm train``) or the offline study (``flatwm offline``)
 SPEC_COMMANDS = ("train", "offline")
 
@@ -72,6 +78,7 @@ class Run:
     overrides: dict[str, Any]  # everything to pass to the agent's config, run_dir included
     run_dir: Path
     command: str = "train"
+    continues: Path | None = None  # where the runs it may start from are (the same cell of another spec)
 
     def config(self) -> Any:
         return build(config_class(self.command, self.overrides["agent"]), self.overrides)
@@ -161,6 +168,11 @@ def expand(spec: Mapping[str, Any], out: Path) -> list[Run]:
         if not isinstance(values, list) or not values:
             raise ConfigError(f"grid key {key!r} needs a non-empty list of values, got {values!r}")
     budget = dict(spec.get("overrides") or {})
+    continues = spec.get("continues")
+    if continues is not None:
+        if command != "offline":
+            raise ConfigError(f"continues: applies to offline specs (command: offline), not to command: {command}")
+        continues = _dir_name("continues", str(continues))
     runs: list[Run] = []
     for task, seed, variant in itertools.product(_as_list(spec, "tasks"), _as_list(spec, "seeds"), variants):
         for point in itertools.product(*grid.values()) if grid else [()]:
@@ -182,6 +194,7 @@ def expand(spec: Mapping[str, Any], out: Path) -> list[Run]:
             cell_dir = _dir_name("grid point", "-".join(f"{k}={v}" for k, v in cell.items()) or "_")
             parts = [_dir_name("name", name), _dir_name("task", task.replace("/", "-")), str(variant["name"]), cell_dir]
             run_dir = out.joinpath(*parts, f"seed{seed}-{rid}")
+            source = out.joinpath(continues, *parts[1:]) if continues else None
             runs.append(
                 Run(
                     rid,
@@ -193,6 +206,7 @@ def expand(spec: Mapping[str, Any], out: Path) -> list[Run]:
                     {**overrides, "run_dir": str(run_dir)},
                     run_dir,
                     command,
+                    source,
                 )
             )
     ids = [r.id for r in runs]
@@ -200,3 +214,35 @@ def expand(spec: Mapping[str, Any], out: Path) -> list[Run]:
         dupes = sorted({r.label() for r in runs if ids.count(r.id) > 1})
         raise ConfigError(f"the spec yields identical runs (same resolved config): {dupes}")
     return runs
+
+
+def continued_run(run: Run) -> Path:
+    """The run ``run`` starts from (its spec ``continues`` another): the one in ``run.continues``
+    with ``run``'s seed whose config is ``run``'s but for as many ``updates`` or fewer, and the
+    most of them; it must hold its checkpoint."""
+    from flatwm.train import checkpoint
+
+    assert run.continues is not None
+    cfg = run.config()
+    defaults = type(cfg).defaults()
+    want = {k: v for k, v in to_dict(cfg).items() if k not in NOT_IN_ID and k != "updates"}
+    found: list[tuple[int, Path]] = []
+    for candidate in sorted(run.continues.glob(f"seed{run.seed}-*")):
+        try:
+            saved = json.loads((candidate / "config.json").read_text())
+        except (OSError, ValueError):
+            continue  # not a run, or one that never started
+        if {k: saved.get(k, defaults.get(k)) for k in want} == want and int(saved["updates"]) <= cfg.updates:
+            found.append((int(saved["updates"]), candidate))
+    if not found:
+        raise ConfigError(
+            f"run {run.label()} continues {run.continues}, but no run there has its config with updates <= "
+            f"{cfg.updates}; run that spec first, or remove continues: from this one"
+        )
+    source = max(found)[1]
+    if not (source / checkpoint.CHECKPOINT).exists():
+        raise ConfigError(
+            f"run {run.label()} would continue {source}, which holds no {checkpoint.CHECKPOINT} "
+            "(a run kept without it, as a committed study is, cannot go on)"
+        )
+    return source

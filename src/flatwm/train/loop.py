@@ -251,7 +251,7 @@ def save_loop(trainer: Any) -> None:
 def restore_loop(trainer: Any, state_cls: type) -> Any:
     """Load ``trainer``'s checkpoint into it; returns the loop state (an instance of ``state_cls``)."""
     state = checkpoint.load(trainer.checkpoint_path)
-    checkpoint.refuse_changed_config(state["config"], to_dict(trainer.cfg), to_dict(type(trainer.cfg)()))
+    checkpoint.refuse_changed_config(state["config"], to_dict(trainer.cfg), type(trainer.cfg).defaults())
     if state["buffer"] is None and not state["loop"]["complete"]:
         raise ValueError(
             f"{trainer.checkpoint_path} holds no replay buffer (save_buffer=false): it cannot be resumed exactly"

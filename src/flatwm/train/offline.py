@@ -13,12 +13,14 @@ generalisation gaps (held-out minus train); at the end (and every ``curvature_fr
 lambda_max of the consistency loss w.r.t. the dynamics weights and R1 at ``r1_radii`` and the
 training radius, on both splits. Writes ``offline.csv`` (a row per measurement), ``final.json``
 (the last measurement, the curvature, wall time) and ``checkpoint.pt`` (resumable bit for bit).
+Resumed with a larger ``updates``, a finished run goes on to the new budget (see ``check_resume``).
 """
 
 from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,14 +31,14 @@ import torch
 
 from flatwm.agents.tdmpc2 import TDMPC2Config, make_agent
 from flatwm.buffers import EpisodeBuffer, datasets
-from flatwm.config import ConfigError, at_least, check_ranges, option, to_dict
+from flatwm.config import ConfigError, at_least, build, check_ranges, option, to_dict
 from flatwm.diagnostics.heldout import Windows, fixed_windows, rollout_errors, value_errors
 from flatwm.envs import make
 from flatwm.train import checkpoint, threads
 from flatwm.train.allocator import keep_freed_memory
 from flatwm.train.lock import hold_run_lock
 from flatwm.train.logging import CSVLog
-from flatwm.train.loop import check_divergence, write_run_files
+from flatwm.train.loop import check_divergence, git_revision, write_run_files
 from flatwm.train.run import clear_run_files, plan_start, resolve_device, set_threads
 from flatwm.train.seeding import global_rng_state, set_global_rng_state, set_seed
 
@@ -104,6 +106,12 @@ class OfflineConfig(TDMPC2Config):
             raise ConfigError(
                 f"dataset={self.dataset!r} is a name, which needs data_dir=<folder of datasets>; or give a .pt path"
             )
+
+    @classmethod
+    def defaults(cls) -> dict[str, Any]:
+        # the checks refuse a dataset name without a data_dir: a file stands in (every saved
+        # offline config names its own dataset)
+        return to_dict(build(cls, {"dataset": "dataset.pt"}))
 
     def dataset_file(self) -> Path:
         if self.dataset.endswith(".pt"):
@@ -269,14 +277,40 @@ class OfflineTrainer:
         }
         checkpoint.save(self.run_dir / checkpoint.CHECKPOINT, state)
 
-    def restore(self) -> None:
+    def restore(self) -> int:
+        """Continue from the checkpoint; returns the budget (``updates``) it was written under."""
         state = checkpoint.load(self.run_dir / checkpoint.CHECKPOINT)
-        self.agent.load_state_dict(state["agent"])
         loop = state["loop"]
+        check_resume(state["config"], self.cfg, int(loop["update"]))
+        self.agent.load_state_dict(state["agent"])
         self.sampler.bit_generator.state = loop["sampler"]
         set_global_rng_state(loop["rng"])
         self.wall = float(loop["wall"])
         self.log.truncate(int(loop["rows"]))
+        return int(state["config"]["updates"])
+
+
+def check_resume(saved: dict[str, Any], cfg: OfflineConfig, done: int) -> None:
+    """A resumed run may change how it runs (``checkpoint.FREE_KEYS``) and raise its budget:
+    the updates made so far are the ones a run with the larger budget makes first (the
+    measurements draw from generators of their own). Nothing else may change."""
+    if cfg.updates < done:
+        raise ValueError(
+            f"updates={cfg.updates} is below the {done} updates the checkpoint has made: a resumed run only goes on"
+        )
+    checkpoint.refuse_changed_config({**saved, "updates": cfg.updates}, to_dict(cfg), OfflineConfig.defaults())
+
+
+def record_extension(run_dir: Path, cfg: OfflineConfig, done: int) -> None:
+    """The run's budget raised to ``cfg.updates`` after ``done`` updates: its config says the new
+    budget, and its meta.json keeps, beside how the run began, how and where it went on."""
+    (run_dir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
+    meta_path = run_dir / "meta.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    meta.setdefault("extended", []).append(
+        {"from_update": done, "updates": cfg.updates, "git_revision": git_revision(), "command": sys.argv}
+    )
+    meta_path.write_text(json.dumps(meta, indent=2, default=str) + "\n")
 
 
 def _consistency_loss(agent: Any, w: Windows) -> tuple[Any, dict[str, torch.Tensor]]:
@@ -306,7 +340,8 @@ def train_offline(cfg: OfflineConfig) -> Path:
         if start == "restart":
             clear_run_files(run_dir)
         if start == "resume":
-            trainer.restore()
+            if trainer.restore() < cfg.updates:
+                record_extension(run_dir, cfg, trainer.agent.updates)
         else:
             write_run_files(run_dir, cfg, trainer.device, {"dataset": str(cfg.dataset_file())})
         with tqdm(

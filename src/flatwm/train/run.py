@@ -120,7 +120,7 @@ def plan_start(cfg: Any, run_dir: Path) -> str:
         saved_config = json.loads(saved.read_text())
     except (OSError, ValueError) as err:
         raise ValueError(f"cannot read {saved}: {err}") from None
-    checkpoint.refuse_changed_config(saved_config, to_dict(cfg), to_dict(type(cfg)()))
+    checkpoint.refuse_changed_config(saved_config, to_dict(cfg), type(cfg).defaults())
     return "restart"
 
 
