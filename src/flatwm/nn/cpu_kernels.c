@@ -56,33 +56,18 @@ static inline float clamp_exp_arg(float h) {
 /* The mean of row i of x + c (c: the preceding Linear layer's bias, added here rather than in a
  * pass of its own) and 1 / its standard deviation, into *m and *rs, and also into mean[i] and
  * rstd[i] for the backward unless mean is NULL. */
-/* The sum over j of d_j = x_j + c_j - shift (squared when `squared`), in LANES independent partial
- * sums added up in a fixed order at the end: a single running sum would make each vector addition
- * wait for the previous one. */
-#define LANES 64
-static inline float row_sum(const float* xr, const float* c, float shift, int64_t cols, int squared) {
-    float acc[LANES] = {0.f};
-    int64_t j = 0;
-    for (; j + LANES <= cols; j += LANES) {
-#pragma omp simd
-        for (int64_t l = 0; l < LANES; ++l) {
-            float d = xr[j + l] + c[j + l] - shift;
-            acc[l] += squared ? d * d : d;
-        }
-    }
-    for (int64_t l = 0; j < cols; ++j, ++l) {
-        float d = xr[j] + c[j] - shift;
-        acc[l] += squared ? d * d : d;
-    }
-    for (int64_t width = LANES / 2; width >= 1; width /= 2)
-        for (int64_t l = 0; l < width; ++l) acc[l] += acc[l + width];
-    return acc[0];
-}
-
 static inline void row_stats(const float* xr, const float* c, int64_t cols, float eps, int64_t i, float* mean,
                              float* rstd, float* m, float* rs) {
-    float mu = row_sum(xr, c, 0.f, cols, 0) / (float)cols;
-    float v = row_sum(xr, c, mu, cols, 1);
+    float s = 0.f;
+#pragma omp simd reduction(+ : s)
+    for (int64_t j = 0; j < cols; ++j) s += xr[j] + c[j];
+    float mu = s / (float)cols;
+    float v = 0.f;
+#pragma omp simd reduction(+ : v)
+    for (int64_t j = 0; j < cols; ++j) {
+        float d = xr[j] + c[j] - mu;
+        v += d * d;
+    }
     float r = 1.0f / sqrtf(v / (float)cols + eps);
     *m = mu;
     *rs = r;

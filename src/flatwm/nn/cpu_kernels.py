@@ -84,11 +84,11 @@ def _flags() -> list[str]:
     return flags
 
 
-def _build() -> Path:
+def _build(path: Path = _SOURCE) -> Path:
     compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if compiler is None:
         raise RuntimeError("no C compiler found (set CC, or install cc / gcc)")
-    source = _SOURCE.read_bytes()
+    source = path.read_bytes()
     flags = _flags()
     key = hashlib.sha256(source + " ".join([compiler, *flags, _cpu_signature()]).encode()).hexdigest()[:16]
     cache = Path(os.environ.get("FLATWM_CACHE", Path.home() / ".cache" / "flatwm")) / "kernels"
@@ -100,10 +100,10 @@ def _build() -> Path:
     with tempfile.TemporaryDirectory(dir=cache) as tmp:
         built = Path(tmp) / target.name
         result = subprocess.run(
-            [compiler, *flags, str(_SOURCE), "-o", str(built), "-lm"], capture_output=True, text=True, check=False
+            [compiler, *flags, str(path), "-o", str(built), "-lm"], capture_output=True, text=True, check=False
         )
         if result.returncode != 0:
-            raise RuntimeError(f"{compiler} failed on {_SOURCE.name}: {result.stderr.strip()[-2000:]}")
+            raise RuntimeError(f"{compiler} failed on {path.name}: {result.stderr.strip()[-2000:]}")
         os.replace(built, target)
     return target
 
@@ -117,15 +117,21 @@ def library() -> ctypes.CDLL | None:
     if os.environ.get("FLATWM_CPU_KERNELS", "1") == "0":
         return None
     try:
-        lib = ctypes.CDLL(str(_build()))
+        _lib = compiled()
     except (OSError, RuntimeError, subprocess.SubprocessError) as err:
         warnings.warn(f"flatwm's fused CPU kernel is unavailable, using the eager path: {err}", stacklevel=2)
         return None
+    return _lib
+
+
+def compiled(source: Path = _SOURCE) -> ctypes.CDLL:
+    """The kernels of ``source`` (flatwm's, or an earlier version of the file for a benchmark),
+    built with the same compiler and flags (cached) and loaded."""
+    lib = ctypes.CDLL(str(_build(source)))
     lib.ln_act_forward.argtypes = [_P] * 7 + [_I, _I, _I, ctypes.c_float]
     lib.ln_act_forward.restype = None
     lib.ln_act_backward.argtypes = [_P] * 12 + [_I, _I, _I]
     lib.ln_act_backward.restype = ctypes.c_int
-    _lib = lib
     return lib
 
 
