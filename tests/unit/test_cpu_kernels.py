@@ -40,8 +40,11 @@ def _inputs(shape: tuple[int, ...], gain: float, seed: int) -> tuple[torch.Tenso
 
 @pytest.mark.parametrize("dim", BLOCKS)
 @pytest.mark.parametrize("gain", [0.5, 30.0])  # 30: pre-activations past both clamps (-87 and 20)
-def test_values_and_gradients_equal_the_float64_definition(kernel: object, gain: float, dim: int | None) -> None:
-    cols = 384 if dim is None else 24 * dim
+@pytest.mark.parametrize("wide", [True, False])  # Mish: 384, a multiple of its 32-wide steps, and 200, not one
+def test_values_and_gradients_equal_the_float64_definition(
+    kernel: object, gain: float, dim: int | None, wide: bool
+) -> None:
+    cols = (384 if wide else 200) if dim is None else (24 if wide else 5) * dim
     x, w, b = (t.requires_grad_() for t in _inputs((3, 40, cols), gain, seed=1))
     grad = torch.randn(3, 40, cols, generator=torch.Generator().manual_seed(2))
     y = layer_norm_act(x, w, b, EPS, dim)
