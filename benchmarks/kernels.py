@@ -1,7 +1,7 @@
 """flatwm's fused CPU blocks per element, beside the eager blocks and plain passes, in one process.
 
-Times ``ln_act_forward`` / ``ln_act_backward`` (LayerNorm -> Mish and LayerNorm -> SimNorm over
-groups of 8) called directly, on a (rows x cols) float32 tensor, one thread, interleaved with:
+Times ``ln_act_forward`` and forward + ``ln_act_backward`` (LayerNorm -> Mish and LayerNorm ->
+SimNorm over groups of 8) called directly, on a (rows x cols) float32 tensor, one thread, interleaved with:
 the eager definitions of the same blocks (``F.layer_norm`` then flatwm's Mish or SimNorm, forward
 and forward + backward), and a copy and a ``torch.tanh`` of the same tensor (what a pass costs
 here). With ``--against OLD.c`` an earlier ``cpu_kernels.c`` is built with the same compiler and
@@ -33,26 +33,35 @@ from flatwm.nn.layers import mish, simnorm
 EPS = 1e-5
 
 
-def kernel_cases(lib: ctypes.CDLL, name: str, x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> dict[str, Any]:
-    rows, cols = x.shape
-    c = torch.zeros(cols)
-    y, gx, mean, rstd = torch.empty_like(x), torch.empty_like(x), torch.empty(rows), torch.empty(rows)
-    gy = torch.randn_like(x)
-    gw, gb, gc = (torch.empty(cols) for _ in range(3))
-    p = [t.data_ptr() for t in (x, c, w, b, y, mean, rstd)]
+class Buffers:
+    """The tensors the kernels read and write, shared by every library timed: how a buffer lies
+    against another in memory (4 KiB apart, say) moves a kernel's time by up to ~10% here, so an
+    A/B must not give each side buffers of its own."""
+
+    def __init__(self, x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> None:
+        rows, cols = x.shape
+        self.x, self.w, self.b, self.c = x, w, b, torch.zeros(cols)
+        self.y, self.gx, self.gy = torch.empty_like(x), torch.empty_like(x), torch.randn_like(x)
+        self.mean, self.rstd = torch.empty(rows), torch.empty(rows)
+        self.gw, self.gb, self.gc = (torch.empty(cols) for _ in range(3))
+
+
+def kernel_cases(lib: ctypes.CDLL, name: str, t: Buffers) -> dict[str, Callable[[], Any]]:
+    rows, cols = t.x.shape
+    forward_args = [u.data_ptr() for u in (t.x, t.c, t.w, t.b, t.y, t.mean, t.rstd)]
+    backward_args = [u.data_ptr() for u in (t.gy, t.y, t.x, t.c, t.mean, t.rstd, t.w, t.b, t.gx, t.gw, t.gb, t.gc)]
     cases: dict[str, Callable[[], Any]] = {}
     for act, dim in (("mish", 0), ("simnorm", 8)):
 
         def forward(dim: int = dim) -> None:
-            lib.ln_act_forward(*p, rows, cols, dim, EPS)
+            lib.ln_act_forward(*forward_args, rows, cols, dim, EPS)
 
         def backward(dim: int = dim) -> None:
-            ptrs = (gy, y, x, c, mean, rstd, w, b, gx, gw, gb, gc)
-            lib.ln_act_backward(*(t.data_ptr() for t in ptrs), rows, cols, dim)
+            forward(dim)  # its own saved statistics and SimNorm's output, whatever ran before
+            lib.ln_act_backward(*backward_args, rows, cols, dim)
 
-        forward()  # the backward's saved statistics and SimNorm's output
         cases[f"{name}_{act}_forward"] = forward
-        cases[f"{name}_{act}_backward"] = backward
+        cases[f"{name}_{act}_forward_backward"] = backward
     return cases
 
 
@@ -78,9 +87,10 @@ def main() -> int:
     if lib is None:
         print("flatwm's fused CPU kernel is unavailable here (no C compiler, or FLATWM_CPU_KERNELS=0)", file=sys.stderr)
         return 1
-    cases = kernel_cases(lib, "flatwm", x, w, b)
+    buffers = Buffers(x, w, b)
+    cases = kernel_cases(lib, "flatwm", buffers)
     if args.against is not None:
-        cases.update(kernel_cases(cpu_kernels.compiled(args.against), "against", x, w, b))
+        cases.update(kernel_cases(cpu_kernels.compiled(args.against), "against", buffers))
     xg, wg, bg = (t.clone().requires_grad_() for t in (x, w, b))
     gy = torch.randn_like(x)
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 import copy
 import math
 import platform
+import random
 import statistics
 import time
 from collections.abc import Callable
@@ -92,10 +93,15 @@ def _machine(dev: torch.device) -> dict[str, Any]:
 
 def time_interleaved(cases: dict[str, Callable[[], Any]], repeats: int, warmup: int = 3) -> dict[str, dict[str, float]]:
     """Run every case once per round, ``warmup`` rounds untimed then ``repeats`` timed; per case
-    the median, min and max seconds."""
+    the median, min and max seconds. Each round runs the cases in a new order (seeded), so that no
+    case always follows the same one: what a case leaves in the caches speeds or slows the next
+    (measured here: a kernel ran 10% slower after a case that streams a fresh tensor)."""
     times: dict[str, list[float]] = {name: [] for name in cases}
+    names, order = list(cases), random.Random(0)
     for i in range(warmup + repeats):
-        for name, fn in cases.items():
+        order.shuffle(names)
+        for name in names:
+            fn = cases[name]
             start = time.perf_counter()
             fn()
             if i >= warmup:

@@ -78,28 +78,15 @@ static inline void row_stats(const float* xr, const float* c, int64_t cols, floa
 }
 
 /* y = Mish(h), h = (x + c - m) rs w + b, for one row. */
-static inline float mish_at(const float* xr, const float* c, float m, float rs, const float* w, const float* b,
-                            int64_t j) {
-    float h = (xr[j] + c[j] - m) * rs * w[j] + b[j];
-    float e = exp_reduced(clamp_exp_arg(h));
-    float n = e * (e + 2.f);
-    return h * (n / (n + 2.f));
-}
-
-/* The row's two halves side by side, 16 elements of each per step: a vector's exponential is a
- * chain of dependent operations, and two independent chains keep the core busier than one
- * (measured with benchmarks/kernels.py --against: this forward 8-13% faster; four chains, or
- * two in the backward, gained nothing). */
 static inline void mish_row(const float* xr, const float* c, float m, float rs, const float* w, const float* b,
                             float* yr, int64_t cols) {
-    int64_t half = cols / 32 * 16;
 #pragma omp simd
-    for (int64_t l = 0; l < half; ++l) {
-        yr[l] = mish_at(xr, c, m, rs, w, b, l);
-        yr[l + half] = mish_at(xr, c, m, rs, w, b, l + half);
+    for (int64_t j = 0; j < cols; ++j) {
+        float h = (xr[j] + c[j] - m) * rs * w[j] + b[j];
+        float e = exp_reduced(clamp_exp_arg(h));
+        float n = e * (e + 2.f);
+        yr[j] = h * (n / (n + 2.f));
     }
-#pragma omp simd
-    for (int64_t l = 2 * half; l < cols; ++l) yr[l] = mish_at(xr, c, m, rs, w, b, l);
 }
 
 /* A softmax over each group of `dim` consecutive entries of the row y, in place, shifted by the
