@@ -36,6 +36,7 @@ test-slow: setup
 bench: setup
 	$(BIN)/python benchmarks/sam_overhead.py
 	$(BIN)/python benchmarks/tdmpc2.py
+	$(BIN)/python benchmarks/kernels.py
 	$(BIN)/python benchmarks/threads.py
 	$(BIN)/python benchmarks/twister.py
 	$(BIN)/python benchmarks/humanoidbench.py
