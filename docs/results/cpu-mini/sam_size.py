@@ -61,7 +61,7 @@ else:
                 cfg = build(TDMPC2Config, {"task": task, "model_size": 1, "seed": seed, "device": "cpu", "threads": 1})
                 env, agent, _ = setup(cfg)
                 env.close()
-                data = collect_common(task, Path(tmp) / f"{seed}.pt", 2, seed)
+                data = collect_common(task, Path(tmp) / f"{task.replace('/', '-')}-{seed}.pt", 2, seed)
                 buffer = EpisodeBuffer(10**6, cfg.horizon, cfg.batch_size)
                 for episode in data["episodes"]:
                     buffer.add(episode)
