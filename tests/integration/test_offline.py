@@ -207,6 +207,14 @@ def test_a_spec_that_continues_another_goes_on_from_its_checkpoints_as_one_longe
         train_offline(offline_cfg(data_dir, longer.run_dir, **{"sam.rho": 1e-2, "updates": 2, "resume": True}))
     with pytest.raises(ValueError, match="differs from the checkpoint's: {'lr'"):
         train_offline(offline_cfg(data_dir, longer.run_dir, **{"sam.rho": 1e-2, "lr": 1e-3, "resume": True}))
+    # a run that died before its first checkpoint starts again under resume=true (the config
+    # is compared with OfflineConfig.defaults(), which OfflineConfig() alone would refuse)
+    from flatwm.train.run import plan_start
+
+    died = tmp_path / "died"
+    died.mkdir()
+    (died / "config.json").write_text((short.run_dir / "config.json").read_text())
+    assert plan_start(offline_cfg(data_dir, died, **{"sam.rho": 1e-2, "updates": 3, "resume": True}), died) == "restart"
     # a spec whose runs match none of the one it continues: the run fails, saying so
     (other,) = expand(
         {**base, "name": "other", "continues": "short", "overrides": {**settings, "updates": 6, "lr": 1e-3}}, tmp_path
