@@ -39,6 +39,13 @@ def changes(agent, buffer: EpisodeBuffer, seed: int) -> list[float]:
     return out
 
 
+def buffer_of(episodes, cfg: TDMPC2Config) -> EpisodeBuffer:
+    buffer = EpisodeBuffer(10**6, cfg.horizon, cfg.batch_size)
+    for episode in episodes:
+        buffer.add(episode)
+    return buffer
+
+
 def show(what: str, values: list[float]) -> None:
     print(what + ", relative change of the gradient: " + ", ".join(f"{v:.3g} at {r:g}" for r, v in zip(RADII, values)))
 
@@ -50,10 +57,10 @@ if len(sys.argv) > 1:
         env, agent, _ = setup(cfg)
         env.close()
         agent.load_state_dict(state["agent"])
-        buffer = EpisodeBuffer(10**6, cfg.horizon, cfg.batch_size)
-        for episode in state["buffer"]["episodes"]:
-            buffer.add(episode)
-        show(f"{run_dir} (sam.rho={cfg.sam.rho:g})", changes(agent, buffer, cfg.seed))
+        show(
+            f"{run_dir} (sam.rho={cfg.sam.rho:g})",
+            changes(agent, buffer_of(state["buffer"]["episodes"], cfg), cfg.seed),
+        )
 else:
     with tempfile.TemporaryDirectory() as tmp:
         for task in ("dmc/cartpole-swingup", "dmc/reacher-easy"):
@@ -62,7 +69,4 @@ else:
                 env, agent, _ = setup(cfg)
                 env.close()
                 data = collect_common(task, Path(tmp) / f"{task.replace('/', '-')}-{seed}.pt", 2, seed)
-                buffer = EpisodeBuffer(10**6, cfg.horizon, cfg.batch_size)
-                for episode in data["episodes"]:
-                    buffer.add(episode)
-                show(f"{task} seed {seed}", changes(agent, buffer, seed))
+                show(f"{task} seed {seed}", changes(agent, buffer_of(data["episodes"], cfg), seed))

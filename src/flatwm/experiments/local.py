@@ -40,6 +40,7 @@ from typing import Any
 from flatwm.experiments.spec import Run, continued_run
 from flatwm.train import checkpoint
 from flatwm.train.lock import LOCK, run_lock_held
+from flatwm.train.loop import read_meta, write_meta
 from flatwm.train.offline import FINAL
 from flatwm.train.offline import LOG as OFFLINE_LOG
 
@@ -104,10 +105,9 @@ def start_from(run: Run) -> None:
     for path in sorted(source.iterdir()):
         if path.is_file() and path.name not in skip:
             shutil.copy2(path, run.run_dir / path.name)
-    meta_path = run.run_dir / "meta.json"
-    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    meta = read_meta(run.run_dir)
     meta["continues"] = str(source)
-    meta_path.write_text(json.dumps(meta, indent=2, default=str) + "\n")
+    write_meta(run.run_dir, meta)
     partial = run.run_dir / (checkpoint.CHECKPOINT + ".partial")
     shutil.copy2(source / checkpoint.CHECKPOINT, partial)
     partial.replace(run.run_dir / checkpoint.CHECKPOINT)  # a copy cut short leaves no checkpoint

@@ -224,15 +224,15 @@ def continued_run(run: Run) -> Path:
 
     assert run.continues is not None
     cfg = run.config()
-    defaults = type(cfg).defaults()
-    want = {k: v for k, v in to_dict(cfg).items() if k not in NOT_IN_ID and k != "updates"}
+    given, defaults = to_dict(cfg), type(cfg).defaults()
     found: list[tuple[int, Path]] = []
     for candidate in sorted(run.continues.glob(f"seed{run.seed}-*")):
         try:
             saved = json.loads((candidate / "config.json").read_text())
         except (OSError, ValueError):
             continue  # not a run, or one that never started
-        if {k: saved.get(k, defaults.get(k)) for k in want} == want and int(saved["updates"]) <= cfg.updates:
+        same = not checkpoint.config_changes(saved, given, defaults, (*NOT_IN_ID, "updates"))
+        if same and int(saved["updates"]) <= cfg.updates:
             found.append((int(saved["updates"]), candidate))
     if not found:
         raise ConfigError(

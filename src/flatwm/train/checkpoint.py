@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import pickle
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -67,13 +68,23 @@ def load(path: Path, mmap: bool = False) -> dict[str, Any]:
 FREE_KEYS = ("resume", "progress", "device", "threads", "enable_wandb", "save_video", "run_dir", "divergence_guard")
 
 
-def refuse_changed_config(saved: dict[str, Any], given: dict[str, Any], defaults: dict[str, Any]) -> None:
-    """Refuse to resume a checkpoint with a config that differs from the one it was written with.
-    A key the checkpoint lacks came into flatwm after it was written: the run had its default."""
-    changed = {
+def config_changes(
+    saved: dict[str, Any], given: dict[str, Any], defaults: dict[str, Any], ignore: Iterable[str]
+) -> dict[str, tuple[Any, Any]]:
+    """The keys of ``given`` (less ``ignore``) whose value differs from the saved config's, as
+    key -> (saved, given). A key the saved config lacks came into flatwm after it was written:
+    the run had its default."""
+    skip = set(ignore)
+    return {
         k: (saved.get(k, defaults.get(k)), v)
         for k, v in given.items()
-        if k not in FREE_KEYS and saved.get(k, defaults.get(k)) != v
+        if k not in skip and saved.get(k, defaults.get(k)) != v
     }
+
+
+def refuse_changed_config(saved: dict[str, Any], given: dict[str, Any], defaults: dict[str, Any]) -> None:
+    """Refuse to resume a checkpoint with a config that differs from the one it was written with
+    (in anything but ``FREE_KEYS``)."""
+    changed = config_changes(saved, given, defaults, FREE_KEYS)
     if changed:
         raise ValueError(f"resume=true with a config that differs from the checkpoint's: {changed} (saved, given)")

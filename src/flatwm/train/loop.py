@@ -93,10 +93,24 @@ def git_revision() -> str:
         return ""
 
 
+def write_config(run_dir: Path, cfg: RunConfig) -> None:
+    (run_dir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
+
+
+def read_meta(run_dir: Path) -> dict[str, Any]:
+    """The run's meta.json (empty if it has none), to amend and write back with :func:`write_meta`."""
+    path = run_dir / "meta.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def write_meta(run_dir: Path, meta: dict[str, Any]) -> None:
+    (run_dir / "meta.json").write_text(json.dumps(meta, indent=2, default=str) + "\n")
+
+
 def write_run_files(run_dir: Path, cfg: RunConfig, device: torch.device, extra: dict[str, Any]) -> None:
     """The self-description of a run: resolved config, versions, git revision, device."""
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
+    write_config(run_dir, cfg)
     meta = {
         "flatwm": __version__,
         "packages": package_versions(),
@@ -109,7 +123,7 @@ def write_run_files(run_dir: Path, cfg: RunConfig, device: torch.device, extra: 
         "command": sys.argv,
         **extra,
     }
-    (run_dir / "meta.json").write_text(json.dumps(meta, indent=2, default=str) + "\n")
+    write_meta(run_dir, meta)
 
 
 def evaluate(

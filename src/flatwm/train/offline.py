@@ -38,7 +38,14 @@ from flatwm.train import checkpoint, threads
 from flatwm.train.allocator import keep_freed_memory
 from flatwm.train.lock import hold_run_lock
 from flatwm.train.logging import CSVLog
-from flatwm.train.loop import check_divergence, git_revision, write_run_files
+from flatwm.train.loop import (
+    check_divergence,
+    git_revision,
+    read_meta,
+    write_config,
+    write_meta,
+    write_run_files,
+)
 from flatwm.train.run import clear_run_files, plan_start, resolve_device, set_threads
 from flatwm.train.seeding import global_rng_state, set_global_rng_state, set_seed
 
@@ -304,13 +311,12 @@ def check_resume(saved: dict[str, Any], cfg: OfflineConfig, done: int) -> None:
 def record_extension(run_dir: Path, cfg: OfflineConfig, done: int) -> None:
     """The run's budget raised to ``cfg.updates`` after ``done`` updates: its config says the new
     budget, and its meta.json keeps, beside how the run began, how and where it went on."""
-    (run_dir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
-    meta_path = run_dir / "meta.json"
-    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    write_config(run_dir, cfg)
+    meta = read_meta(run_dir)
     meta.setdefault("extended", []).append(
         {"from_update": done, "updates": cfg.updates, "git_revision": git_revision(), "command": sys.argv}
     )
-    meta_path.write_text(json.dumps(meta, indent=2, default=str) + "\n")
+    write_meta(run_dir, meta)
 
 
 def _consistency_loss(agent: Any, w: Windows) -> tuple[Any, dict[str, torch.Tensor]]:
