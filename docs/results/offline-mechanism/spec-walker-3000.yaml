@@ -1,14 +1,13 @@
 # The offline mechanism study (issue 12), walker-run again for twice as many updates: at 1,500
 # its held-out loss was still falling (6% in the last 250 updates at radius 0), so these runs
 # check where it flattens and whether the radius comparisons change there. The grid of
-# spec.yaml and spec-planned.yaml on walker-run alone, both datasets, 3,000 updates. Each run
-# starts from its 1,500-update run's checkpoint (continues: offline, under the same --out) and
-# goes on to 3,000: the same run as one of 3,000 updates from the start, which also kept the
-# curvature measured at 1,500. Run from the repository root, after those two specs:
+# spec.yaml and spec-planned.yaml on walker-run alone, both datasets, 3,000 updates from the
+# start. (With the 1,500-update runs' checkpoints at hand, `continues: offline` would start each
+# run from its 1,500-update run instead and give the same run; the committed runs keep no
+# checkpoints, so these were trained from the start.) Run from the repository root:
 #   flatwm sweep docs/results/offline-mechanism/spec-walker-3000.yaml --out docs/results/offline-mechanism/runs
 name: offline-walker-3000
 command: offline
-continues: offline
 agent: tdmpc2
 tasks: [dmc/walker-run]
 seeds: [1, 2, 3]
