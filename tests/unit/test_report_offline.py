@@ -86,3 +86,25 @@ def test_equal_pairs_give_p_1_and_the_report_writes_its_table_and_figures(tmp_pa
         assert (tmp_path / "out" / f"{name}.png").stat().st_size > 1000
     with pytest.raises(ValueError, match="no offline run"):
         report([tmp_path / "out"], tmp_path / "o2", lambda p, why: None)
+
+
+def test_convergence_reads_the_last_quarter_and_the_lowest_point_of_the_logged_curve(tmp_path: Path) -> None:
+    from flatwm.report.offline import OfflineRun, convergence, convergence_markdown
+
+    held = [1.0, 0.5, 0.4, 0.42, 0.44]  # lowest at update 200, then rising
+    train = [1.0, 0.6, 0.5, 0.45, 0.45]
+    rows = [
+        {"update": 100.0 * i, "heldout_consistency": h, "train_consistency": t}
+        for i, (h, t) in enumerate(zip(held, train))
+    ]
+    run = OfflineRun(tmp_path, "dmc/walker-run", "random", "random", 0.0, "dynamics", 1, K, rows[-1], rows, 1.0, 400)
+    c = convergence(run)
+    # the last quarter of 400 updates starts at the last logged update at or before 300
+    assert c["from_update"] == 300 and c["tail_change"] == pytest.approx(0.44 / 0.42 - 1)
+    assert c["lowest_update"] == 200 and c["above_lowest"] == pytest.approx(0.44 / 0.4 - 1)
+    assert convergence(run, "train_consistency")["tail_change"] == pytest.approx(0.0)
+    # logged every 150: the quarter reaches back past 300 to the last log at or before it
+    sparse = [r for r in rows if r["update"] in (0.0, 100.0, 400.0)]
+    assert convergence(OfflineRun(**{**run.__dict__, "rows": sparse}))["from_update"] == 100
+    text = convergence_markdown([run, OfflineRun(**{**run.__dict__, "seed": 2})])
+    assert "| 0 | +4.8% (+4.8 to +4.8) from 300 | 200, 200 | +10.0% (+10.0 to +10.0) | +0.0% (+0.0 to +0.0) |" in text

@@ -6,7 +6,9 @@ Every quantity is the run's last measurement (after its last update). For each r
 quantity the table gives the mean over seeds ± SEM, and against radius 0 the mean paired
 difference with a paired t-test (one-tailed, H1: the radius lowers it, and two-tailed). Figures:
 held-out open-loop latent error against k per radius; lambda_max, held-out loss and the gap
-against the radius; the held-out consistency loss over updates.
+against the radius; the held-out consistency loss over updates. Whether that loss has
+flattened is tabled per radius: its change over the last quarter of the updates, the update
+where it was lowest and how far above that lowest value it ended.
 """
 
 from __future__ import annotations
@@ -204,6 +206,73 @@ def markdown(rows: list[dict[str, Any]], runs: list[OfflineRun]) -> str:
     return "\n".join(lines)
 
 
+def _curve(run: OfflineRun, column: str) -> list[tuple[float, float]]:
+    return [(row["update"], row[column]) for row in run.rows if math.isfinite(row.get(column, math.nan))]
+
+
+def convergence(run: OfflineRun, column: str = "heldout_consistency") -> dict[str, float]:
+    """How one run's logged ``column`` ends: its relative change over the last quarter of the
+    updates (from the last logged update at or before 3/4 of them), the update where it was lowest
+    and how far above that lowest value it ended (relative)."""
+    curve = _curve(run, column)
+    if len(curve) < 2:
+        return {}
+    end_u, end = curve[-1]
+    start_u, start = max((c for c in curve if c[0] <= 0.75 * end_u), default=curve[0])
+    low_u, low = min(curve, key=lambda c: c[1])
+    return {
+        "from_update": start_u,
+        "tail_change": end / start - 1 if start else math.nan,
+        "lowest_update": low_u,
+        "above_lowest": end / low - 1 if low else math.nan,
+    }
+
+
+def _pct_range(values: list[float]) -> str:
+    if not values:
+        return "-"
+    mean = f"{100 * float(np.mean(values)):+.1f}%"
+    return mean if len(values) == 1 else f"{mean} ({100 * min(values):+.1f} to {100 * max(values):+.1f})"
+
+
+def convergence_markdown(runs: list[OfflineRun]) -> str:
+    """Per (task, dataset, target) and radius: whether the held-out and training consistency
+    losses had flattened by the last update, over the seeds."""
+    lines = [
+        "### Has the loss flattened?",
+        "",
+        "Per radius, over seeds: the relative change of the consistency loss over the last quarter of the "
+        "updates (mean, and the seeds' range), the update where the held-out loss was lowest (per seed), "
+        "and how far above its lowest value it ended.",
+        "",
+    ]
+    for group in sorted({r.group for r in runs}):
+        mine = sorted((r for r in runs if r.group == group), key=lambda r: (r.rho, r.seed))
+        ends = {r.updates for r in mine}
+        lines += [
+            f"{group[0]}, dataset `{group[1]}`, SAM on {group[2]}, after {'/'.join(map(str, sorted(ends)))} updates:",
+            "",
+            "| rho | held-out: change over last quarter | held-out: lowest at update | held-out: last above lowest "
+            "| train: change over last quarter |",
+            "|---|---|---|---|---|",
+        ]
+        for rho in sorted({r.rho for r in mine}):
+            held = [convergence(r) for r in mine if r.rho == rho]
+            train = [convergence(r, "train_consistency") for r in mine if r.rho == rho]
+            held = [c for c in held if c]
+            train = [c for c in train if c]
+            starts = sorted({int(c["from_update"]) for c in held + train})
+            lines.append(
+                f"| {rho:g} | {_pct_range([c['tail_change'] for c in held])}"
+                f"{' from ' + '/'.join(map(str, starts)) if starts else ''} "
+                f"| {', '.join(str(int(c['lowest_update'])) for c in held) or '-'} "
+                f"| {_pct_range([c['above_lowest'] for c in held])} "
+                f"| {_pct_range([c['tail_change'] for c in train])} |"
+            )
+        lines.append("")
+    return "\n".join(lines)
+
+
 def figures(runs: list[OfflineRun], out: Path) -> list[Path]:
     """The study's figures, one panel per (task, dataset, target)."""
     from flatwm.report.plots import _pyplot
@@ -319,6 +388,7 @@ def report(paths: list[Path], out: Path, skip: Callable[[Path, str], None]) -> s
     rows = summary_rows(runs)
     write_summary_csv(rows, out / "summary.csv")
     text = f"# flatwm offline study\n\n{len(runs)} runs from {', '.join(map(str, paths))}.\n\n" + markdown(rows, runs)
+    text += "\n" + convergence_markdown(runs)
     try:
         for p in figures(runs, out):
             text += f"\n![{p.stem}]({p.name})\n"
