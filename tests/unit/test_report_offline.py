@@ -16,10 +16,15 @@ scipy_stats = pytest.importorskip("scipy.stats")
 K = 2
 
 
-def write_run(root: Path, rho: float, seed: int, consistency: float, lam: float) -> Path:
-    d = root / f"rho{rho:g}-seed{seed}"
+def write_run(root: Path, rho: float, seed: int, consistency: float, lam: float, updates: int = 10) -> Path:
+    d = root / f"rho{rho:g}-seed{seed}-u{updates}"
     d.mkdir(parents=True)
-    last = {"update": 10.0, "heldout_consistency": consistency, "heldout_lambda_max": lam, "train_lambda_max": lam / 2}
+    last = {
+        "update": float(updates),
+        "heldout_consistency": consistency,
+        "heldout_lambda_max": lam,
+        "train_lambda_max": lam / 2,
+    }
     for k in range(1, K + 1):
         last[f"heldout_latent_{k}"] = consistency * k
         last[f"train_latent_{k}"] = consistency * k / 2
@@ -29,7 +34,7 @@ def write_run(root: Path, rho: float, seed: int, consistency: float, lam: float)
         "behaviour": "uniform random actions",
         "sam": {"rho": rho, "target": "dynamics", "mode": "term"},
         "seed": seed,
-        "updates": 10,
+        "updates": updates,
         "update_seconds": 2.0 * (1 + rho),
         "last": last,
     }
@@ -103,8 +108,23 @@ def test_convergence_reads_the_last_quarter_and_the_lowest_point_of_the_logged_c
     assert c["from_update"] == 300 and c["tail_change"] == pytest.approx(0.44 / 0.42 - 1)
     assert c["lowest_update"] == 200 and c["above_lowest"] == pytest.approx(0.44 / 0.4 - 1)
     assert convergence(run, "train_consistency")["tail_change"] == pytest.approx(0.0)
-    # logged every 150: the quarter reaches back past 300 to the last log at or before it
+    # logged at 0, 100 and 400 only: the quarter reaches back past 300 to the last log before it
     sparse = [r for r in rows if r["update"] in (0.0, 100.0, 400.0)]
     assert convergence(OfflineRun(**{**run.__dict__, "rows": sparse}))["from_update"] == 100
     text = convergence_markdown([run, OfflineRun(**{**run.__dict__, "seed": 2})])
     assert "| 0 | +4.8% (+4.8 to +4.8) from 300 | 200, 200 | +10.0% (+10.0 to +10.0) | +0.0% (+0.0 to +0.0) |" in text
+
+
+def test_runs_of_different_budgets_are_never_pooled_or_paired(tmp_path: Path) -> None:
+    for seed in (1, 2):
+        write_run(tmp_path, 0.0, seed, 1.0, 5.0, updates=10)
+        write_run(tmp_path, 0.1, seed, 0.5 * seed, 5.0, updates=10)
+        write_run(tmp_path, 0.0, seed, 3.0, 5.0, updates=20)  # radius 0 only: nothing to pair at 20
+    rows = summary_rows(find_offline_runs([tmp_path], lambda p, why: None))
+    held = [r for r in rows if r["quantity"] == "heldout_consistency"]
+    assert sorted((r["updates"], r["rho"], r["seeds"], r["mean"]) for r in held) == [
+        (10, 0.0, 2, 1.0),
+        (10, 0.1, 2, 0.75),
+        (20, 0.0, 2, 3.0),
+    ]
+    assert next(r for r in held if r["rho"] == 0.1)["vs0_diff"] == pytest.approx(-0.25)

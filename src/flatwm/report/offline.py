@@ -1,7 +1,8 @@
 """The offline study's report: what each SAM radius did to the world model, against radius 0.
 
 Runs (directories holding ``final.json``, from ``flatwm offline`` or a ``command: offline``
-sweep) are grouped by task and dataset; within a group by radius, seeds paired with radius 0's.
+sweep) are grouped by task, dataset, SAM target and number of updates (runs of different budgets
+are never pooled); within a group by radius, seeds paired with radius 0's.
 Every quantity is the run's last measurement (after its last update). For each radius and
 quantity the table gives the mean over seeds ± SEM, and against radius 0 the mean paired
 difference with a paired t-test (one-tailed, H1: the radius lowers it, and two-tailed). Figures:
@@ -41,6 +42,14 @@ QUANTITIES = (
 )
 
 
+# (task, dataset, SAM target, updates): the runs one table compares
+Group = tuple[str, str, str, int]
+
+
+def _title(group: Group) -> str:
+    return f"{group[0]} ({group[1]}, {group[3]} updates)"
+
+
 @dataclass
 class OfflineRun:
     path: Path
@@ -57,8 +66,8 @@ class OfflineRun:
     updates: int
 
     @property
-    def group(self) -> tuple[str, str, str]:
-        return self.task, self.dataset, self.target
+    def group(self) -> Group:
+        return self.task, self.dataset, self.target, self.updates
 
 
 def _floats(row: dict[str, str]) -> dict[str, float]:
@@ -125,12 +134,12 @@ def _paired(runs: list[OfflineRun], base: list[OfflineRun], column: str) -> dict
 
 
 def summary_rows(runs: list[OfflineRun]) -> list[dict[str, Any]]:
-    """One row per (task, dataset, target, radius, quantity): mean, SEM, seeds, and the paired test."""
-    groups: dict[tuple[str, str, str], dict[float, list[OfflineRun]]] = defaultdict(lambda: defaultdict(list))
+    """One row per (task, dataset, target, updates, radius, quantity): mean, SEM, seeds, and the paired test."""
+    groups: dict[Group, dict[float, list[OfflineRun]]] = defaultdict(lambda: defaultdict(list))
     for r in runs:
         groups[r.group][r.rho].append(r)
     out = []
-    for (task, dataset, target), by_rho in sorted(groups.items()):
+    for (task, dataset, target, updates), by_rho in sorted(groups.items()):
         base = by_rho.get(0.0, [])
         K = min(r.open_loop for rs in by_rho.values() for r in rs)
         base_time = float(np.mean([r.update_seconds / r.updates for r in base])) if base else math.nan
@@ -148,6 +157,7 @@ def summary_rows(runs: list[OfflineRun]) -> list[dict[str, Any]]:
                         "task": task,
                         "dataset": dataset,
                         "target": target,
+                        "updates": updates,
                         "rho": rho,
                         "quantity": col,
                         "label": _key(label, K),
@@ -168,10 +178,11 @@ def _fmt(x: float, digits: int = 3) -> str:
 
 def markdown(rows: list[dict[str, Any]], runs: list[OfflineRun]) -> str:
     lines = []
-    keys = sorted({(r["task"], r["dataset"], r["target"]) for r in rows})
-    for task, dataset, target in keys:
-        mine = [r for r in rows if (r["task"], r["dataset"], r["target"]) == (task, dataset, target)]
-        some = next(x for x in runs if x.group == (task, dataset, target))
+    keys = sorted({(r["task"], r["dataset"], r["target"], r["updates"]) for r in rows})
+    for key in keys:
+        task, dataset, target, _ = key
+        mine = [r for r in rows if (r["task"], r["dataset"], r["target"], r["updates"]) == key]
+        some = next(x for x in runs if x.group == key)
         lines += [
             f"### {task}, dataset `{dataset}`, SAM on {target}",
             "",
@@ -236,7 +247,7 @@ def _pct_range(values: list[float]) -> str:
 
 
 def convergence_markdown(runs: list[OfflineRun]) -> str:
-    """Per (task, dataset, target) and radius: whether the held-out and training consistency
+    """Per (task, dataset, target, updates) and radius: whether the held-out and training consistency
     losses had flattened by the last update, over the seeds."""
     lines = [
         "### Has the loss flattened?",
@@ -248,9 +259,8 @@ def convergence_markdown(runs: list[OfflineRun]) -> str:
     ]
     for group in sorted({r.group for r in runs}):
         mine = sorted((r for r in runs if r.group == group), key=lambda r: (r.rho, r.seed))
-        ends = {r.updates for r in mine}
         lines += [
-            f"{group[0]}, dataset `{group[1]}`, SAM on {group[2]}, after {'/'.join(map(str, sorted(ends)))} updates:",
+            f"{group[0]}, dataset `{group[1]}`, SAM on {group[2]}, after {group[3]} updates:",
             "",
             "| rho | held-out: change over last quarter | held-out: lowest at update | held-out: last above lowest "
             "| train: change over last quarter |",
@@ -274,7 +284,7 @@ def convergence_markdown(runs: list[OfflineRun]) -> str:
 
 
 def figures(runs: list[OfflineRun], out: Path) -> list[Path]:
-    """The study's figures, one panel per (task, dataset, target)."""
+    """The study's figures, one panel per (task, dataset, target, updates)."""
     from flatwm.report.plots import _pyplot
 
     plt = _pyplot()
@@ -292,7 +302,7 @@ def figures(runs: list[OfflineRun], out: Path) -> list[Path]:
         plt.close(fig)
         paths.append(out / name)
 
-    def by_rho(group: tuple[str, str, str]) -> dict[float, list[OfflineRun]]:
+    def by_rho(group: Group) -> dict[float, list[OfflineRun]]:
         d: dict[float, list[OfflineRun]] = defaultdict(list)
         for r in runs:
             if r.group == group:
@@ -312,7 +322,7 @@ def figures(runs: list[OfflineRun], out: Path) -> list[Path]:
             if len(rs) > 1:
                 e = y.std(0, ddof=1) / math.sqrt(len(rs))
                 ax.fill_between(ks, y.mean(0) - e, y.mean(0) + e, color=c, alpha=0.15)
-        ax.set_title(f"{g[0]} ({g[1]})", fontsize=9)
+        ax.set_title(_title(g), fontsize=9)
         ax.set_xlabel("open-loop steps k")
         ax.set_ylabel("latent MSE vs encoded z_{t+k}")
         ax.legend(fontsize=7)
@@ -347,7 +357,7 @@ def figures(runs: list[OfflineRun], out: Path) -> list[Path]:
                     label=col,
                 )
             ax.set_xscale("log")
-            ax.set_title(f"{g[0]} ({g[1]})", fontsize=9)
+            ax.set_title(_title(g), fontsize=9)
             ax.set_xlabel("SAM radius rho (leftmost point: rho=0)")
             ax.legend(fontsize=7)
         save(fig, name)
@@ -364,7 +374,7 @@ def figures(runs: list[OfflineRun], out: Path) -> list[Path]:
             c = "black" if rho == 0 else colours(i / max(len(rhos) - 1, 1))
             ax.plot(updates, y, color=c, label=f"rho={rho:g}")
         ax.set_yscale("log")
-        ax.set_title(f"{g[0]} ({g[1]})", fontsize=9)
+        ax.set_title(_title(g), fontsize=9)
         ax.set_xlabel("update")
         ax.legend(fontsize=7)
     save(fig, "heldout_curves.png")
