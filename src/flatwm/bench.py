@@ -85,6 +85,7 @@ def _machine(dev: torch.device) -> dict[str, Any]:
         "torch": torch.__version__,
         "python": platform.python_version(),
         "machine": platform.machine(),
+        "cpu": cpu_kernels.cpu_model(),
         "device": str(dev),
         "threads": torch.get_num_threads(),
         "fused_cpu_kernel": dev.type == "cpu" and cpu_kernels.library() is not None,

@@ -253,3 +253,15 @@ def test_cpu_autocast_keeps_the_eager_path(kernel: object) -> None:
         y = layer(x)
         want = eager_layer_norm_act(F.linear(x, layer.weight, layer.bias), layer.ln.weight, layer.ln.bias, EPS)
     assert y.dtype == want.dtype and torch.equal(y, want)
+
+
+def test_cpu_model_names_the_model_and_the_widest_vector_extension() -> None:
+    from flatwm.nn.cpu_kernels import cpu_model
+
+    xeon = "processor\t: 0\nmodel name\t: Intel(R) Xeon(R) Platinum\nflags\t\t: fpu sse4_2 avx avx2 avx512f avx512bw\n"
+    assert cpu_model(xeon).startswith("Intel(R) Xeon(R) Platinum (") and cpu_model(xeon).endswith(", avx512f)")
+    epyc = "processor\t: 0\nmodel name\t: AMD EPYC\nflags\t\t: fpu sse4_2 avx avx2\n"
+    assert cpu_model(epyc).endswith(", avx2)")
+    import platform
+
+    assert cpu_model("").endswith(f" ({platform.machine()})")  # no cpuinfo: no extension named, no error

@@ -59,6 +59,24 @@ def _cpu_signature() -> str:
     return "\n".join(keep) or platform.machine()
 
 
+def cpu_model(cpuinfo: str | None = None) -> str:
+    """The CPU's model name and widest vector extension the fused kernels can use, e.g.
+    ``"AMD EPYC (x86_64, avx2)"``: runs record it because float rounding, and so a run's digits,
+    depend on the vector width the kernels were built for. ``cpuinfo`` is /proc/cpuinfo's text
+    (read when not given)."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            cpuinfo = ""
+    fields = dict(line.split(":", 1) for line in cpuinfo.splitlines()[:64] if ":" in line)
+    fields = {k.strip(): v.strip() for k, v in fields.items()}
+    name = fields.get("model name") or platform.processor() or "unknown CPU"
+    flags = set(fields.get("flags", "").split())
+    widest = next((f for f in ("avx512f", "avx2", "avx", "sse4_2") if f in flags), None)
+    return f"{name} ({platform.machine()}{', ' + widest if widest else ''})"
+
+
 def _torch_uses_libgomp() -> bool:
     """True where torch's threads come from a GNU OpenMP runtime already loaded in this process.
 

@@ -33,6 +33,7 @@ from flatwm.buffers import EpisodeBuffer
 from flatwm.buffers.datasets import entry, stack
 from flatwm.config import RunConfig, to_dict
 from flatwm.envs import Env
+from flatwm.nn import cpu_kernels
 from flatwm.train import checkpoint, threads
 from flatwm.train.logging import RunLogger
 from flatwm.train.seeding import global_rng_state, set_global_rng_state
@@ -116,9 +117,7 @@ def write_run_files(run_dir: Path, cfg: RunConfig, device: torch.device, extra: 
         "packages": package_versions(),
         "git_revision": git_revision(),
         "device": str(device),
-        "device_name": torch.cuda.get_device_name(device)
-        if device.type == "cuda"
-        else platform.processor() or platform.machine(),
+        "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_kernels.cpu_model(),
         "python": platform.python_version(),
         "command": sys.argv,
         **extra,
