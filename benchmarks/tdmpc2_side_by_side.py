@@ -218,7 +218,10 @@ def main() -> None:
         row["speedup"] = ratios
         print(key, json.dumps(row), flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
+    from flatwm.nn.cpu_kernels import cpu_model  # the parent's flatwm: here, not --old-src
+
     meta = {
+        "cpu": cpu_model(),
         "repeats": args.repeats,
         "load_after": os.getloadavg(),
         "revisions": {
