@@ -24,15 +24,19 @@ def test_fused_adam_follows_the_loop_on_the_agents_groups(dtype: torch.dtype) ->
     ours = adam([{"params": g, "lr": lr} for g, lr in zip(groups, lrs)], lr=cfg.lr)
     loop = torch.optim.Adam([{"params": g, "lr": lr} for g, lr in zip(twins, lrs)], lr=cfg.lr, foreach=False)
     gen = torch.Generator().manual_seed(0)
-    for step in range(20):
+    steps = 20
+    for step in range(steps):
         for a, b in zip(sum(groups, []), sum(twins, [])):
             a.grad = torch.randn(a.shape, dtype=dtype, generator=gen) * 10.0 ** (-step % 4)
             b.grad = a.grad.clone()
         ours.step()
         loop.step()
-    ulp = torch.finfo(dtype).eps  # rounding of the weight, and of a step of size lr near zero
+    # Rounding of the weight (relative), and of each step of size about lr (absolute): a weight near
+    # zero keeps every step's rounding, and the fused kernel rounds differently per CPU (its vector
+    # width), so the absolute part grows with the steps. A wrong lr, beta or eps is off by ~lr * 0.1.
+    ulp = torch.finfo(dtype).eps
     for a, b in zip(sum(groups, []), sum(twins, [])):
-        torch.testing.assert_close(a, b, rtol=4 * ulp, atol=4 * ulp * cfg.lr)
+        torch.testing.assert_close(a, b, rtol=4 * ulp, atol=2 * ulp * cfg.lr * steps)
 
 
 def test_adam_falls_back_where_no_fused_kernel_exists() -> None:
