@@ -49,13 +49,20 @@ _lib: ctypes.CDLL | None = None
 _tried = False
 
 
+def _cpuinfo() -> str | None:
+    """/proc/cpuinfo's text, or None where there is none."""
+    try:
+        return Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return None
+
+
 def _cpu_signature() -> str:
     """The CPU's model and feature flags: a library built with -march=native runs only where they match."""
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-    except OSError:
+    text = _cpuinfo()
+    if text is None:
         return platform.processor() or platform.machine()
-    keep = [line for line in lines if line.startswith(("model name", "flags"))][:2]
+    keep = [line for line in text.splitlines() if line.startswith(("model name", "flags"))][:2]
     return "\n".join(keep) or platform.machine()
 
 
@@ -65,10 +72,7 @@ def cpu_model(cpuinfo: str | None = None) -> str:
     depend on the vector width the kernels were built for. ``cpuinfo`` is /proc/cpuinfo's text
     (read when not given)."""
     if cpuinfo is None:
-        try:
-            cpuinfo = Path("/proc/cpuinfo").read_text()
-        except OSError:
-            cpuinfo = ""
+        cpuinfo = _cpuinfo() or ""
     fields = dict(line.split(":", 1) for line in cpuinfo.splitlines()[:64] if ":" in line)
     fields = {k.strip(): v.strip() for k, v in fields.items()}
     name = fields.get("model name") or platform.processor() or "unknown CPU"
