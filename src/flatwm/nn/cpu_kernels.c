@@ -77,15 +77,27 @@ static inline void row_stats(const float* xr, const float* c, int64_t cols, floa
     }
 }
 
-/* y = Mish(h), h = (x + c - m) rs w + b, for one row. */
+/* Mish's divisions run in a pass of their own over a chunk of this many elements: in one loop
+ * with the exponential before them, a core with 128-bit vector units (AMD znver1) took 2.5x as
+ * long for the same instructions, as if the long chain of each element kept its divider idle. */
+#define CHUNK 64
+
+/* y = Mish(h), h = (x + c - m) rs w + b, for one row: h and n = e (e + 2) in a first pass over
+ * each chunk, h n / (n + 2) in a second (the same operations as one pass, bit for bit). */
 static inline void mish_row(const float* xr, const float* c, float m, float rs, const float* w, const float* b,
                             float* yr, int64_t cols) {
+    float n[CHUNK];
+    for (int64_t j0 = 0; j0 < cols; j0 += CHUNK) {
+        int64_t len = cols - j0 < CHUNK ? cols - j0 : CHUNK;
 #pragma omp simd
-    for (int64_t j = 0; j < cols; ++j) {
-        float h = (xr[j] + c[j] - m) * rs * w[j] + b[j];
-        float e = exp_reduced(clamp_exp_arg(h));
-        float n = e * (e + 2.f);
-        yr[j] = h * (n / (n + 2.f));
+        for (int64_t j = 0; j < len; ++j) {
+            float h = (xr[j0 + j] + c[j0 + j] - m) * rs * w[j0 + j] + b[j0 + j];
+            float e = exp_reduced(clamp_exp_arg(h));
+            yr[j0 + j] = h;
+            n[j] = e * (e + 2.f);
+        }
+#pragma omp simd
+        for (int64_t j = 0; j < len; ++j) yr[j0 + j] *= n[j] / (n[j] + 2.f);
     }
 }
 
@@ -213,17 +225,28 @@ static inline int thread_slot(void) {
 #endif
 }
 
-/* dL/dh of Mish for one row, h = xhat w + b: Mish'(h) = t + h sigmoid(h) (1 - t^2). */
+/* dL/dh of Mish for one row, h = xhat w + b: Mish'(h) = t + h sigmoid(h) (1 - t^2), with the
+ * divisions in a second pass over each chunk as in mish_row. */
 static inline void mish_backward_row(const float* gyr, const float* xh, const float* w, const float* b, float* gh,
                                      int64_t cols) {
+    float e[CHUNK], n[CHUNK];
+    for (int64_t j0 = 0; j0 < cols; j0 += CHUNK) {
+        int64_t len = cols - j0 < CHUNK ? cols - j0 : CHUNK;
 #pragma omp simd
-    for (int64_t j = 0; j < cols; ++j) {
-        float h = xh[j] * w[j] + b[j];
-        float e = exp_reduced(clamp_exp_arg(h));
-        float n = e * (e + 2.f);
-        float tt = n / (n + 2.f);
-        float sig = e / (e + 1.f);
-        gh[j] = gyr[j] * (tt + h * sig * (1.f - tt * tt));
+        for (int64_t j = 0; j < len; ++j) {
+            float h = xh[j0 + j] * w[j0 + j] + b[j0 + j];
+            float ej = exp_reduced(clamp_exp_arg(h));
+            gh[j0 + j] = h;
+            e[j] = ej;
+            n[j] = ej * (ej + 2.f);
+        }
+#pragma omp simd
+        for (int64_t j = 0; j < len; ++j) {
+            float h = gh[j0 + j];
+            float tt = n[j] / (n[j] + 2.f);
+            float sig = e[j] / (e[j] + 1.f);
+            gh[j0 + j] = gyr[j0 + j] * (tt + h * sig * (1.f - tt * tt));
+        }
     }
 }
 
