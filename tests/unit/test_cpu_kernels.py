@@ -40,7 +40,8 @@ def _inputs(shape: tuple[int, ...], gain: float, seed: int) -> tuple[torch.Tenso
 
 @pytest.mark.parametrize("dim", BLOCKS)
 @pytest.mark.parametrize("gain", [0.5, 30.0])  # 30: pre-activations past both clamps (-87 and 20)
-@pytest.mark.parametrize("wide", [True, False])  # Mish: 384, a multiple of a 16-float vector, and 200, not one
+# Mish: 384, a multiple of a 16-float vector, and 200, neither one nor a multiple of the kernel's 64-element chunks
+@pytest.mark.parametrize("wide", [True, False])
 def test_values_and_gradients_equal_the_float64_definition(
     kernel: object, gain: float, dim: int | None, wide: bool
 ) -> None:
