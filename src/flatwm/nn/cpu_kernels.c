@@ -79,7 +79,8 @@ static inline void row_stats(const float* xr, const float* c, int64_t cols, floa
 
 /* Mish's divisions run in a pass of their own over a chunk of this many elements: in one loop
  * with the exponential before them, a core with 128-bit vector units (AMD znver1) took 2.5x as
- * long for the same instructions, as if the long chain of each element kept its divider idle. */
+ * long for the same instructions. Why is not pinned down: there a loop of divisions alone runs
+ * at 0.5 ns per element, and the exponential's loop alone at 2. The results are the same. */
 #define CHUNK 64
 
 /* y = Mish(h), h = (x + c - m) rs w + b, for one row: h and n = e (e + 2) in a first pass over
