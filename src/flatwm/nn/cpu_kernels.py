@@ -6,8 +6,9 @@ layer norm, then the one-exponential Mish of :mod:`flatwm.nn.layers`), and the b
 six: at model size 1 they cost more than the matrix products around them. LayerNorm -> SimNorm
 adds a strided softmax and its copies. ``cpu_kernels.c`` does each block, each direction, in one
 pass per row, vectorised by the compiler (Mish's divisions in a second sweep over each 64-element
-chunk of the row while it is in L1: see the C file for why). The forward keeps each row's mean and 1 / std, and the
-backward recomputes the normalised rows from the block's input: no normalised copy is stored.
+chunk of the row while it is in L1: see the C file for why). The forward keeps each row's mean
+and 1 / std, and the backward recomputes the normalised rows from the block's input: no
+normalised copy is stored.
 
 They are an option, never a requirement. The C file is compiled on first use with the system's C
 compiler (``$CC`` or ``cc``) into ``$FLATWM_CACHE`` (default ``~/.cache/flatwm``), keyed by the
