@@ -230,21 +230,20 @@ static inline int thread_slot(void) {
  * divisions in a second pass over each chunk as in mish_row. */
 static inline void mish_backward_row(const float* gyr, const float* xh, const float* w, const float* b, float* gh,
                                      int64_t cols) {
-    float e[CHUNK], n[CHUNK];
+    float e[CHUNK];
     for (int64_t j0 = 0; j0 < cols; j0 += CHUNK) {
         int64_t len = cols - j0 < CHUNK ? cols - j0 : CHUNK;
 #pragma omp simd
         for (int64_t j = 0; j < len; ++j) {
             float h = xh[j0 + j] * w[j0 + j] + b[j0 + j];
-            float ej = exp_reduced(clamp_exp_arg(h));
             gh[j0 + j] = h;
-            e[j] = ej;
-            n[j] = ej * (ej + 2.f);
+            e[j] = exp_reduced(clamp_exp_arg(h));
         }
 #pragma omp simd
         for (int64_t j = 0; j < len; ++j) {
             float h = gh[j0 + j];
-            float tt = n[j] / (n[j] + 2.f);
+            float n = e[j] * (e[j] + 2.f);
+            float tt = n / (n + 2.f);
             float sig = e[j] / (e[j] + 1.f);
             gh[j0 + j] = gyr[j0 + j] * (tt + h * sig * (1.f - tt * tt));
         }
