@@ -7,6 +7,13 @@ machine state. Cases per (task shapes, model size, threads): ``update`` (one upd
 of random episodes), ``act`` (one MPPI decision), ``online_step`` (act, two physics steps of the
 real dm_control task (action repeat 2), one update). Medians over the timed rounds.
 
+After the timed rounds each worker runs one update and one act() under the profiler, which counts
+their matrix-product FLOPs, and flatwm's worker measures this machine's matrix-product rate
+(``flatwm.bench.matmul_peak_gflops``). flatwm's FLOP floor (its FLOPs at that rate) bounds what
+any implementation of the same products could reach here: the official median over that floor is
+the largest speedup over the official code it leaves room for, and flatwm's median over it is
+how far flatwm is from it.
+
     python benchmarks/tdmpc2_side_by_side.py --official-python /path/venv/bin/python \
         --official-src /path/tdmpc2/tdmpc2 [--old-src /path/worktree/src] [--repeats 10]
     python benchmarks/tdmpc2_side_by_side.py --old-src /path/worktree/src \
@@ -25,6 +32,7 @@ import statistics
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 RESULTS = Path(__file__).parent / "results" / "tdmpc2_side_by_side.json"
 CONFIGS = [  # (task, model size, threads), as issue 13's targets are stated
@@ -41,6 +49,7 @@ COMMON = r"""
 import json, sys, time
 import numpy as np, torch
 task, size, threads = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+MATMUL_OPS = frozenset(json.loads(sys.argv[4]))  # flatwm.bench's, passed by the parent
 torch.set_num_threads(threads)
 from dm_control import suite
 domain, name = task.split("-", 1)
@@ -77,6 +86,9 @@ for o, a, r in episodes:
 rng = np.random.default_rng(0)
 update = lambda: agent.update(buf.sample(rng))
 act = lambda: agent.act(obs, t0=False, eval_mode=False)
+def peak_gflops():  # asked of the current flatwm only (an earlier checkout may lack it)
+    from flatwm.bench import matmul_peak_gflops
+    return matmul_peak_gflops(torch.device("cpu"))
 """
 )
 
@@ -112,11 +124,21 @@ act = lambda: agent.act(obs, t0=False)
 
 SERVE = r"""
 cases = {"update": update, "act": act, "online_step": lambda: (env_step(act()), update())}
+def matmul_gflop(fn):
+    from torch.profiler import ProfilerActivity, profile
+    with profile(activities=[ProfilerActivity.CPU], with_flops=True) as prof:
+        fn()
+    return sum(e.flops or 0 for e in prof.events() if e.name in MATMUL_OPS) / 1e9
 print("ready", flush=True)
 for line in sys.stdin:
-    fn = cases[line.strip()]
-    start = time.perf_counter(); fn(); took = time.perf_counter() - start
-    print(json.dumps(took), flush=True)
+    command = line.strip()
+    if command == "matmul_gflop":
+        print(json.dumps({"update": matmul_gflop(update), "act": matmul_gflop(act)}), flush=True)
+    elif command == "peak_gflops":
+        print(json.dumps(peak_gflops()), flush=True)
+    else:
+        start = time.perf_counter(); cases[command](); took = time.perf_counter() - start
+        print(json.dumps(took), flush=True)
 """
 
 
@@ -142,10 +164,13 @@ class Worker:
             raise RuntimeError(f"a benchmark worker exited with code {self.proc.wait()}")
         return line.strip()
 
-    def time(self, case: str) -> float:
-        self.proc.stdin.write(case + "\n")  # type: ignore[union-attr]
+    def ask(self, command: str) -> Any:
+        self.proc.stdin.write(command + "\n")  # type: ignore[union-attr]
         self.proc.stdin.flush()  # type: ignore[union-attr]
-        return float(self._line())
+        return json.loads(self._line())
+
+    def time(self, case: str) -> float:
+        return float(self.ask(case))
 
     def close(self) -> None:
         self.proc.stdin.close()  # type: ignore[union-attr]
@@ -187,9 +212,13 @@ def main() -> None:
             parser.error(f"--configs entry {item!r} is not task:model_size:threads, e.g. cartpole-swingup:1:1")
         configs.append((parts[0], int(parts[1]), int(parts[2])))
     here = str(Path(__file__).resolve().parents[1] / "src")
-    results: dict[str, dict[str, dict[str, float]]] = {}
+    sys.path.insert(0, here)
+    from flatwm.bench import MATMUL_OPS
+    from flatwm.nn.cpu_kernels import cpu_model  # the parent's flatwm: here, not --old-src
+
+    results: dict[str, dict[str, Any]] = {}
     for task, size, threads in configs:
-        argv = [task, str(size), str(threads)]
+        argv = [task, str(size), str(threads), json.dumps(sorted(MATMUL_OPS))]
         workers: dict[str, Worker] = {}
         if args.official_python:
             workers["official"] = Worker(
@@ -207,6 +236,8 @@ def main() -> None:
                     took = worker.time(case)
                     if i >= 2:
                         times[name][case].append(took)
+        gflop = {name: worker.ask("matmul_gflop") for name, worker in workers.items()}
+        peak = workers["flatwm"].ask("peak_gflops")
         for worker in workers.values():
             worker.close()
         key = f"{task} size={size} threads={threads}"
@@ -216,10 +247,17 @@ def main() -> None:
         if "flatwm_before" in row:
             ratios |= {f"{c}_vs_before": row["flatwm_before"][c] / row["flatwm"][c] for c in row["flatwm"]}
         row["speedup"] = ratios
+        floor = {c: gflop["flatwm"][c] / peak for c in ("update", "act")}
+        matmul = row["matmul"] = {
+            "peak_gflops": peak,
+            "gflop": gflop,
+            "flatwm_floor_s": floor,
+            "flatwm_over_floor": {c: row["flatwm"][c] / floor[c] for c in floor},
+        }
+        if "official" in row:  # the most any implementation of flatwm's products could gain here
+            matmul["official_over_flatwm_floor"] = {c: row["official"][c] / floor[c] for c in floor}
         print(key, json.dumps(row), flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    from flatwm.nn.cpu_kernels import cpu_model  # the parent's flatwm: here, not --old-src
-
     meta = {
         "cpu": cpu_model(),
         "repeats": args.repeats,

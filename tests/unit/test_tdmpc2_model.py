@@ -79,7 +79,7 @@ class KnownOptimum(TDMPC2WorldModel):
     best = torch.tensor([0.3, -0.6])
 
     def next(self, z, a, params=None):  # noqa: ANN001, ANN201
-        return z
+        return z.expand(*a.shape[:-1], -1)  # one latent row stands for all of a's rows, as TDMPC2WorldModel.next
 
     def reward(self, z, a, params=None):  # noqa: ANN001, ANN201
         return torch.log(self.two_hot.encode(-((a - self.best) ** 2).sum(-1, keepdim=True)))
@@ -354,3 +354,27 @@ def test_heads_on_a_fixed_latent_equal_the_heads_on_the_concatenation() -> None:
     torch.testing.assert_close(outs[0], outs[1], rtol=1e-13, atol=1e-13)
     torch.testing.assert_close(grads[0], grads[1], rtol=1e-12, atol=1e-13)
     assert grads[0].abs().max() > 1e-3
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])  # float32: the fused CPU blocks
+def test_one_latent_row_for_many_actions_equals_the_repeated_rows(dtype: torch.dtype) -> None:
+    # planning's first step: z's share of the first layer becomes a bias formed once
+    torch.manual_seed(0)
+    model = TDMPC2WorldModel(WorldModelDims(5, 3, **MODEL_SIZES[1])).to(dtype)
+    for p in model.parameters():
+        p.data.normal_(0, 0.1)
+    z, a = model.encode(torch.randn(1, 5, dtype=dtype)).detach(), torch.randn(64, 3, dtype=dtype)
+    tol = {"rtol": 1e-12, "atol": 1e-13} if dtype is torch.float64 else {"rtol": 1e-5, "atol": 1e-6}
+    for verb in (model.next, model.reward):
+        outs, grads = [], []
+        for row in (z, z.expand(64, -1)):
+            model.zero_grad()
+            out = verb(row, a)
+            out.square().sum().backward()
+            outs.append(out.detach())
+            grads.append([p.grad.clone() for p in model.parameters() if p.grad is not None])
+        assert outs[0].shape == (64, outs[1].shape[-1]) and outs[0].std() > 0
+        torch.testing.assert_close(outs[0], outs[1], **tol)
+        assert len(grads[0]) == len(grads[1]) > 0
+        for g0, g1 in zip(grads[0], grads[1]):
+            torch.testing.assert_close(g0, g1, **tol)

@@ -1,6 +1,17 @@
 """Building blocks shared by the world models: normalised MLPs, SimNorm, two-hot regression."""
 
-from flatwm.nn.layers import Dropout, Mish, NormedLinear, SimNorm, dropout, mish, mlp, simnorm, trunc_normal_init
+from flatwm.nn.layers import (
+    Dropout,
+    Mish,
+    NormedLinear,
+    SimNorm,
+    dropout,
+    mish,
+    mlp,
+    shared_rows_first,
+    simnorm,
+    trunc_normal_init,
+)
 from flatwm.nn.twohot import TwoHot, symexp, symlog
 
 __all__ = [
@@ -12,6 +23,7 @@ __all__ = [
     "dropout",
     "mish",
     "mlp",
+    "shared_rows_first",
     "simnorm",
     "symexp",
     "symlog",

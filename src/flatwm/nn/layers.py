@@ -187,11 +187,13 @@ class NormedLinear(nn.Linear):
         self.dropout = Dropout(dropout) if dropout else None
 
     def forward(self, x: Tensor) -> Tensor:
+        return self.forward_with(x, self.weight, self.bias)
+
+    def forward_with(self, x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+        """The block with the Linear part's ``weight`` and ``bias`` given (:func:`shared_rows_first`)."""
         if self.dropout is None and type(self.act) in (Mish, SimNorm):  # the bias too in the fused pass
-            return linear_layer_norm_act(
-                x, self.weight, self.bias, self.ln.weight, self.ln.bias, self.ln.eps, self._group()
-            )
-        return self.normalise(super().forward(x))
+            return linear_layer_norm_act(x, weight, bias, self.ln.weight, self.ln.bias, self.ln.eps, self._group())
+        return self.normalise(F.linear(x, weight, bias))
 
     def normalise(self, h: Tensor) -> Tensor:
         """Dropout, LayerNorm and the activation of ``h``, the Linear part's output."""
@@ -204,6 +206,22 @@ class NormedLinear(nn.Linear):
     def _group(self) -> int | None:
         """The fused block's SimNorm group size; None for Mish."""
         return self.act.dim if isinstance(self.act, SimNorm) else None
+
+
+def shared_rows_first(net: nn.Sequential, z: Tensor, a: Tensor) -> Tensor:
+    """``net([z, a])`` for one row ``z`` (1, Z) beside every row of ``a`` (N, A): (N, out).
+
+    Planning scores hundreds of action sequences from the one encoded observation. The first
+    layer's product splits as W [z, a] + c = W_a a + (W_z z + c): z's share is a bias formed once,
+    so the layer multiplies the A action features of each row rather than Z + A (the same sum in
+    another order, equal to fp32 rounding).
+    """
+    first, rest = net[0], net[1:]
+    split = z.shape[-1]
+    bias = torch.addmv(first.bias, first.weight[:, :split], z.reshape(split))
+    weight = first.weight[:, split:]
+    h = first.forward_with(a, weight, bias) if isinstance(first, NormedLinear) else F.linear(a, weight, bias)
+    return rest(h)
 
 
 def mlp(

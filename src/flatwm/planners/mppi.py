@@ -34,15 +34,21 @@ def two_heads(num_q: int, generator: torch.Generator | None = None) -> list[int]
 
 @torch.no_grad()
 def rollout(wm: TDMPC2WorldModel, z: Tensor, actions: Tensor, discount: float) -> tuple[Tensor, Tensor, Tensor]:
-    """The discounted predicted rewards of ``actions`` (H, N, A) from ``z`` (N, L), the
-    still-alive mask (1 without a termination head) and the final latents: (N, 1), (N, 1), (N, L)."""
-    h, n = actions.shape[0], z.shape[0]
+    """The discounted predicted rewards of ``actions`` (H, N, A) from ``z`` (N, L), or from one
+    latent (1, L) that all N sequences start from, the still-alive mask (1 without a termination
+    head) and the final latents: (N, 1), (N, 1), (N, L)."""
+    h, n = actions.shape[0], actions.shape[1]
     latents = [z]
     for t in range(h):
         latents.append(wm.next(latents[-1], actions[t]))
-    # Only the dynamics chain is sequential: the rewards (and terminations) of all H steps are
-    # predicted in one batch of H N rows, the same numbers as step by step in fewer, larger products.
-    reward = wm.two_hot.decode(wm.reward(torch.cat(latents[:-1]), actions.reshape(h * n, -1))).view(h, n, 1)
+    # Only the dynamics chain is sequential: the rewards (and terminations) of the H steps are
+    # predicted in one batch of H N rows, the same numbers as step by step in fewer, larger
+    # products; a shared first latent's step goes alone, by the cheaper shared-row product.
+    first = int(z.shape[0] != n)
+    logits = [wm.reward(z, actions[0])] if first else []
+    if h > first:
+        logits.append(wm.reward(torch.cat(latents[first:-1]), actions[first:].reshape(-1, actions.shape[-1])))
+    reward = wm.two_hot.decode(torch.cat(logits)).view(h, n, 1)
     ret = torch.zeros(n, 1, dtype=z.dtype, device=z.device)
     alive = torch.ones_like(ret)
     survives = None
@@ -96,13 +102,13 @@ def plan(
     h, a_dim, n, n_pi = cfg.horizon, wm.dims.action_dim, cfg.num_samples, cfg.num_pi_trajs
     device, dtype = z.device, z.dtype
     actions = torch.empty(h, n, a_dim, device=device, dtype=dtype)
+    # z stays one row: the rollouts' first steps take it as a row shared by all their sequences
     if n_pi > 0:
-        z_pi = z.expand(n_pi, -1)
+        z_pi = z
         for t in range(h - 1):
-            actions[t, :n_pi], _ = wm.pi(z_pi)
+            actions[t, :n_pi], _ = wm.pi(z_pi.expand(n_pi, -1))
             z_pi = wm.next(z_pi, actions[t, :n_pi])
-        actions[-1, :n_pi], _ = wm.pi(z_pi)
-    z = z.expand(n, -1)
+        actions[-1, :n_pi], _ = wm.pi(z_pi.expand(n_pi, -1))
     mean = torch.zeros(h, a_dim, device=device, dtype=dtype)
     if prev_mean is not None:
         mean[:-1] = prev_mean[1:]
@@ -110,11 +116,11 @@ def plan(
     # The policy's trajectories are the same in every iteration: their rewards are predicted once.
     # Their terminal values are drawn afresh each iteration with the rest, in one batch, so the
     # random draws are those of scoring all samples together.
-    fixed = rollout(wm, z[:n_pi], actions[:, :n_pi], discount) if n_pi > 0 else None
+    fixed = rollout(wm, z, actions[:, :n_pi], discount) if n_pi > 0 else None
     for _ in range(cfg.iterations):
         noise = torch.randn(h, n - n_pi, a_dim, device=device, dtype=dtype)
         actions[:, n_pi:] = (mean.unsqueeze(1) + std.unsqueeze(1) * noise).clamp(-1, 1)
-        parts = rollout(wm, z[n_pi:], actions[:, n_pi:], discount)
+        parts = rollout(wm, z, actions[:, n_pi:], discount)
         if fixed is not None:
             parts = tuple(torch.cat(pair) for pair in zip(fixed, parts))
         value = terminal_value(wm, *parts, h, discount).nan_to_num(0)

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.func import functional_call
 
-from flatwm.nn import SimNorm, TwoHot, mlp, trunc_normal_init
+from flatwm.nn import SimNorm, TwoHot, mlp, shared_rows_first, trunc_normal_init
 
 Params = Mapping[str, Tensor] | None
 
@@ -171,11 +171,19 @@ class TDMPC2WorldModel(nn.Module):
         return _call(self.encoder, params, obs)
 
     def next(self, z: Tensor, a: Tensor, params: Params = None) -> Tensor:
-        return _call(self.dynamics, params, torch.cat([z, a], -1))
+        """The next latent; ``z`` may be one row (1, L) for all of ``a``'s rows (planning)."""
+        return self._of_latent_action(self.dynamics, params, z, a)
 
     def reward(self, z: Tensor, a: Tensor, params: Params = None) -> Tensor:
-        """Two-hot logits of the one-step reward."""
-        return _call(self.reward_head, params, torch.cat([z, a], -1))
+        """Two-hot logits of the one-step reward; ``z`` may be one row (1, L), as in :meth:`next`."""
+        return self._of_latent_action(self.reward_head, params, z, a)
+
+    def _of_latent_action(self, net: nn.Sequential, params: Params, z: Tensor, a: Tensor) -> Tensor:
+        if z.dim() == 2 and z.shape[0] == 1 and a.dim() == 2 and a.shape[0] != 1:
+            if params is None:
+                return shared_rows_first(net, z, a)
+            z = z.expand(a.shape[0], -1)
+        return _call(net, params, torch.cat([z, a], -1))
 
     def termination(self, z: Tensor, params: Params = None) -> Tensor:
         """Logits of the termination probability (episodic tasks only)."""
