@@ -7,12 +7,14 @@ machine state. Cases per (task shapes, model size, threads): ``update`` (one upd
 of random episodes), ``act`` (one MPPI decision), ``online_step`` (act, two physics steps of the
 real dm_control task (action repeat 2), one update). Medians over the timed rounds.
 
-After the timed rounds each worker runs one update and one act() under the profiler, which counts
-their matrix-product FLOPs, and flatwm's worker measures this machine's matrix-product rate
-(``flatwm.bench.matmul_peak_gflops``). flatwm's FLOP floor (its FLOPs at that rate) bounds what
-any implementation of the same products could reach here: the official median over that floor is
-the largest speedup over the official code it leaves room for, and flatwm's median over it is
-how far flatwm is from it.
+Each round flatwm's worker also measures this machine's matrix-product rate at the round's thread
+count (``flatwm.bench.matmul_peak_gflops`` at 512 x 512, one loop of about 2 GFLOP): this host's
+rate moves by 1.6x from minute to minute, so one measurement at the end does not describe the
+rounds, and the median over the rounds is taken, as for the cases. After the timed rounds each
+worker runs one update and one act() under the profiler, which counts their matrix-product FLOPs.
+flatwm's FLOP floor (its FLOPs at the median rate) bounds what any implementation of the same
+products could reach here: the official median over that floor is the largest speedup over the
+official code it leaves room for, and flatwm's median over it is how far flatwm is from it.
 
     python benchmarks/tdmpc2_side_by_side.py --official-python /path/venv/bin/python \
         --official-src /path/tdmpc2/tdmpc2 [--old-src /path/worktree/src] [--repeats 10]
@@ -88,7 +90,7 @@ update = lambda: agent.update(buf.sample(rng))
 act = lambda: agent.act(obs, t0=False, eval_mode=False)
 def peak_gflops():  # asked of the current flatwm only (an earlier checkout may lack it)
     from flatwm.bench import matmul_peak_gflops
-    return matmul_peak_gflops(torch.device("cpu"))
+    return matmul_peak_gflops(torch.device("cpu"), size=512, repeats=1)
 """
 )
 
@@ -230,14 +232,18 @@ def main() -> None:
         times: dict[str, dict[str, list[float]]] = {
             w: {c: [] for c in ("update", "act", "online_step")} for w in workers
         }
+        rates: list[float] = []  # this machine's matrix-product GFLOP/s, once a round
         for i in range(args.repeats + 2):
             for case in ("update", "act", "online_step"):
                 for name, worker in workers.items():
                     took = worker.time(case)
                     if i >= 2:
                         times[name][case].append(took)
+            rate = workers["flatwm"].ask("peak_gflops")
+            if i >= 2:
+                rates.append(rate)
         gflop = {name: worker.ask("matmul_gflop") for name, worker in workers.items()}
-        peak = workers["flatwm"].ask("peak_gflops")
+        peak = statistics.median(rates)
         for worker in workers.values():
             worker.close()
         key = f"{task} size={size} threads={threads}"
@@ -250,6 +256,7 @@ def main() -> None:
         floor = {c: gflop["flatwm"][c] / peak for c in ("update", "act")}
         matmul = row["matmul"] = {
             "peak_gflops": peak,
+            "peak_gflops_range": [min(rates), max(rates)],
             "gflop": gflop,
             "flatwm_floor_s": floor,
             "flatwm_over_floor": {c: row["flatwm"][c] / floor[c] for c in floor},

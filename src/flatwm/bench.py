@@ -135,17 +135,21 @@ ELEMENTWISE_OPS = frozenset(
 
 
 def matmul_peak_gflops(device: torch.device, size: int = 1024, repeats: int = 5) -> float:
-    """This machine's dense float32 matrix-product rate at the current thread count (best of
-    ``repeats``): the rate the FLOP floor of a case is computed at."""
+    """This machine's dense float32 matrix-product rate at the current thread count: the best of
+    ``repeats`` timed loops of size x size products (about 2 GFLOP a loop, one product at 1024),
+    after one untimed loop. The rate the FLOP floor of a case is computed at."""
     a = torch.randn(size, size, device=device)
     b = torch.randn(size, size, device=device)
+    calls = max(1, 2**31 // (2 * size**3))
     best = math.inf
-    for _ in range(repeats + 1):
+    for i in range(repeats + 1):
         _sync(device)
         start = time.perf_counter()
-        a @ b
+        for _ in range(calls):
+            a @ b
         _sync(device)
-        best = min(best, time.perf_counter() - start)
+        if i > 0:
+            best = min(best, (time.perf_counter() - start) / calls)
     return 2 * size**3 / best / 1e9
 
 
