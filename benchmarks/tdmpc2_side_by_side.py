@@ -261,8 +261,9 @@ def main() -> None:
             "flatwm_floor_s": floor,
             "flatwm_over_floor": {c: row["flatwm"][c] / floor[c] for c in floor},
         }
-        if "official" in row:  # the most any implementation of flatwm's products could gain here
-            matmul["official_over_flatwm_floor"] = {c: row["official"][c] / floor[c] for c in floor}
+        for other in ("official", "flatwm_before"):  # the most any implementation of flatwm's products could gain
+            if other in row:
+                matmul[f"{other}_over_flatwm_floor"] = {c: row[other][c] / floor[c] for c in floor}
         print(key, json.dumps(row), flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     meta = {
