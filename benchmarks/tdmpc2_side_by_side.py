@@ -8,9 +8,10 @@ of random episodes), ``act`` (one MPPI decision), ``online_step`` (act, two phys
 real dm_control task (action repeat 2), one update). Medians over the timed rounds.
 
 Each round flatwm's worker also measures this machine's matrix-product rate at the round's thread
-count (``flatwm.bench.matmul_peak_gflops`` at 512 x 512, one loop of about 2 GFLOP): this host's
-rate moves by 1.6x from minute to minute, so one measurement at the end does not describe the
-rounds, and the median over the rounds is taken, as for the cases. After the timed rounds each
+count (``flatwm.bench.matmul_peak_gflops`` at 512 x 512, one loop of about 2 GFLOP): on the AMD
+EPYC of the README the rate moved between 27.6 and 65.0 GFLOP/s within one run, so one
+measurement at the end does not describe the rounds, and the median over the rounds is taken,
+as for the cases. After the timed rounds each
 worker runs one update and one act() under the profiler, which counts their matrix-product FLOPs.
 flatwm's FLOP floor (its FLOPs at the median rate) bounds what any implementation of the same
 products could reach here: the official median over that floor is the largest speedup over the
