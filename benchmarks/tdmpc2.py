@@ -3,6 +3,10 @@
 cartpole-swingup and dog-run shapes (batch 256).
 
     python benchmarks/tdmpc2.py [--repeats 20]
+    python benchmarks/tdmpc2.py --case dmc/walker-run,1,1,64 --out benchmarks/results/tdmpc2_offline_shapes.json
+
+``--case task,size,threads,batch`` (repeatable) replaces the default cases: the second line measures
+the offline study's shapes, whose SAM cost ratio ``flatwm report --offline`` uses for equal compute.
 
 Per case the profiler's shares (matrix products, elementwise, other ops, outside ops), the ratio of
 the median time to the matrix-product FLOP floor at this machine's measured matmul rate, the
@@ -21,20 +25,29 @@ from flatwm.bench import bench_tdmpc2
 
 RESULTS = Path(__file__).parent / "results" / "tdmpc2.json"
 CASES = [
-    (task, size, threads) for size, threads in ((1, 1), (5, 2)) for task in ("dmc/cartpole-swingup", "dmc/dog-run")
+    (task, size, threads, 256) for size, threads in ((1, 1), (5, 2)) for task in ("dmc/cartpole-swingup", "dmc/dog-run")
 ]
+
+
+def parse_case(text: str) -> tuple[str, int, int, int]:
+    try:
+        task, size, threads, batch = text.split(",")
+        return task, int(size), int(threads), int(batch)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--case {text!r}: expected task,size,threads,batch") from None
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=20, help="timed rounds after 3 warm-ups")
     parser.add_argument("--out", type=Path, default=RESULTS, help="where to write the JSON results")
+    parser.add_argument("--case", type=parse_case, action="append", help="task,size,threads,batch (repeatable)")
     args = parser.parse_args()
     results = {}
-    for task, size, threads in CASES:
-        name = f"{task} size={size} threads={threads}"
+    for task, size, threads, batch in args.case or CASES:
+        name = f"{task} size={size} threads={threads}" + (f" batch={batch}" if batch != 256 else "")
         r = results[name] = bench_tdmpc2(
-            task=task, model_size=size, batch_size=256, repeats=args.repeats, threads=threads
+            task=task, model_size=size, batch_size=batch, repeats=args.repeats, threads=threads
         )
         t, p = r["timings"], r["profiles"]
         print(

@@ -73,8 +73,11 @@ def test_an_offline_run_measures_both_splits_and_resumes_bit_for_bit(data_dir: P
     assert final["train_episodes"] == 2 and final["heldout_episodes"] == 1 and final["updates"] == 6
     last = final["last"]
     for split in ("train", "heldout"):
-        for key in ("consistency", "latent_1", "latent_4", "reward_4", "value_mae", "lambda_max", "r1_0.01"):
+        for key in ("consistency", "latent_1", "latent_4", "reward_4", "value_mae", "value_centred_mae", "lambda_max"):
             assert float(last[f"{split}_{key}"]) >= 0, (split, key)
+        assert float(last[f"{split}_r1_0.01"]) >= 0
+        # Lanczos's convergence is kept beside its value: the residual bound and the products it took
+        assert 1 <= int(float(last[f"{split}_lanczos_iter"])) <= 40 and float(last[f"{split}_lanczos_residual"]) >= 0
     assert float(last["gap_latent_4"]) == pytest.approx(float(last["heldout_latent_4"]) - float(last["train_latent_4"]))
     assert float(rows[-1]["heldout_latent_1"]) < float(rows[0]["heldout_latent_1"])  # six updates already help
 

@@ -11,6 +11,7 @@ from torch.func import functional_call
 
 from flatwm.diagnostics import (
     first_order_sharpness,
+    hessian_top_eigen,
     hessian_top_eigenvalues,
     hessian_trace,
     zeroth_order_sharpness,
@@ -65,6 +66,19 @@ def test_top_eigenvalues_of_tiny_mlp_match_full_hessian(k: int) -> None:
     assert len(found) == k and found == sorted(found, reverse=True)
     for f, e in zip(found, exact.tolist()):
         assert abs(f - e) <= 1e-4 * abs(e), (found, exact)
+
+
+def test_the_residual_bound_holds_and_says_whether_lanczos_converged() -> None:
+    a, w, loss_fn = quadratic(torch.linspace(0.1, 5.0, 60).tolist(), seed=3)
+    vals, vecs = torch.linalg.eigh(a)
+    done = hessian_top_eigen(loss_fn, [w], k=1, max_iter=60, tol=1e-8)
+    assert done.converged and done.iterations < 60 and done.residuals[0] <= 1e-8 * 5.0
+    assert abs(done.values[0] - float(vals[-1])) <= done.residuals[0] + 1e-12
+    cut = hessian_top_eigen(loss_fn, [w], k=1, max_iter=4, tol=1e-8)
+    assert not cut.converged and cut.iterations == 4
+    # an eigenvalue lies within the residual of the Ritz value; for this spectrum the top one
+    assert abs(cut.values[0] - float(vals[-1])) <= cut.residuals[0]
+    assert hessian_top_eigenvalues(loss_fn, [w], k=1, max_iter=4, tol=1e-8) == cut.values
 
 
 def test_top_eigenvalues_are_algebraic_not_largest_magnitude() -> None:

@@ -142,6 +142,8 @@ def test_value_error_compares_the_mean_of_all_q_heads_at_the_logged_action_with_
     assert got["value_starts"] == len(starts) == 6
     assert got["value_bias"] == pytest.approx(sum(errors) / len(errors), rel=1e-5)
     assert got["value_mae"] == pytest.approx(sum(map(abs, errors)) / len(errors), rel=1e-5)
+    mean = sum(errors) / len(errors)
+    assert got["value_centred_mae"] == pytest.approx(sum(abs(e - mean) for e in errors) / len(errors), rel=1e-5)
 
 
 def test_offline_config_refuses_the_online_loops_keys_and_a_dataset_it_cannot_find() -> None:

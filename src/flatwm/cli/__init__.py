@@ -94,6 +94,13 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="report offline-study runs (flatwm offline): each radius against radius 0",
     )
+    report.add_argument(
+        "--sam-cost",
+        type=float,
+        default=None,
+        help="with --offline: one SAM update's cost in plain updates, for the equal-compute comparison "
+        "(default: the offline shapes' measured ratio, flatwm.report.offline.SAM_COST)",
+    )
     for name, (_, text) in COMMANDS.items():
         p = sub.add_parser(name, help=text, description=text, add_help=False)
         p.add_argument("-h", "--help", action="store_true", help="show the keys this command takes")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -131,13 +132,18 @@ def cmd_report(args: argparse.Namespace) -> int:
         print(f"flatwm report: warning: skipped {run_dir}: {problem}", file=sys.stderr)
         skipped.append(problem)
 
+    if args.sam_cost is not None and not args.offline:
+        raise ConfigError(f"--sam-cost {args.sam_cost:g} applies to --offline reports only")
     if args.offline:
-        from flatwm.report.offline import report
+        from flatwm.report.offline import SAM_COST, report
 
-        text = report([Path(p) for p in args.runs], out, skip)
+        sam_cost = SAM_COST if args.sam_cost is None else args.sam_cost
+        if not (math.isfinite(sam_cost) and sam_cost >= 1):
+            raise ConfigError(f"--sam-cost {sam_cost!r}: expected a number >= 1 (a SAM update's cost in plain updates)")
+        text = report([Path(p) for p in args.runs], out, skip, sam_cost)
         (out / "index.html").write_text(to_html(text, "flatwm offline study"))
         print(text)
-        print(f"wrote {out / 'report.md'}, {out / 'summary.csv'} and {out / 'index.html'}")
+        print(f"wrote {out / 'report.md'}, its CSVs (summary, comparisons, pooled) and {out / 'index.html'}")
         return 0
 
     records = load_runs([Path(p) for p in args.runs], skip)

@@ -142,11 +142,18 @@ def value_starts(episodes: list[dict[str, Tensor]], discount: float, tail: float
 
 @torch.no_grad()
 def value_errors(agent, episodes: list[dict[str, Tensor]], tail: float, count: int) -> dict[str, float]:  # noqa: ANN001
-    """Q(s_t, a_t) against the discounted return from t, on ``count`` starts spread evenly over
-    the valid ones (see :func:`value_starts`)."""
+    """Q(s_t, a_t) against the discounted return G_t from t, on ``count`` starts spread evenly over
+    the valid ones (see :func:`value_starts`): with e = Q - G, the mean |e|, the bias mean e, the
+    mean |e - mean e| (the error with the bias removed) and the mean |G|."""
     starts = value_starts(episodes, agent.discount, tail)
     if not starts:
-        return {"value_mae": math.nan, "value_bias": math.nan, "value_return_scale": math.nan, "value_starts": 0}
+        return {
+            "value_mae": math.nan,
+            "value_bias": math.nan,
+            "value_centred_mae": math.nan,
+            "value_return_scale": math.nan,
+            "value_starts": 0,
+        }
     chosen = [starts[i] for i in evenly(len(starts), count)]
     obs = torch.stack([episodes[e]["obs"][t] for e, t, _ in chosen]).to(agent.device)
     action = torch.stack([episodes[e]["action"][t + 1] for e, t, _ in chosen]).to(agent.device)
@@ -163,9 +170,12 @@ def value_errors(agent, episodes: list[dict[str, Tensor]], tail: float, count: i
         .double()
         .cpu()
     )
+    error = q - g
     return {
-        "value_mae": float((q - g).abs().mean()),
-        "value_bias": float((q - g).mean()),
+        "value_mae": float(error.abs().mean()),
+        "value_bias": float(error.mean()),
+        # an offset shared by every start hides any change in how well Q ranks states: without it
+        "value_centred_mae": float((error - error.mean()).abs().mean()),
         "value_return_scale": float(g.abs().mean()),
         "value_starts": len(chosen),
     }

@@ -7,6 +7,7 @@ and an agent's dynamics loss on a replay batch. Hessian-vector products use doub
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -92,21 +93,33 @@ def _tridiagonal(alpha: np.ndarray, beta: np.ndarray) -> np.ndarray:
     return np.diag(alpha) + np.diag(beta, 1) + np.diag(beta, -1)
 
 
-def hessian_top_eigenvalues(
+@dataclass(frozen=True)
+class TopEigen:
+    """Lanczos's top Ritz values (descending), each one's residual bound ``||H y - theta y||``, the
+    Hessian-vector products it took, and whether every residual met the tolerance."""
+
+    values: list[float]
+    residuals: list[float]
+    iterations: int
+    converged: bool
+
+
+def hessian_top_eigen(
     loss_fn: LossFn,
     params: ParamsLike,
     k: int = 1,
     max_iter: int = 100,
     tol: float = 1e-4,
     seed: int = 0,
-) -> list[float]:
-    """The ``k`` largest *algebraic* eigenvalues of the Hessian of ``loss_fn()`` w.r.t. ``params``.
+) -> TopEigen:
+    """The ``k`` largest *algebraic* eigenvalues of the Hessian of ``loss_fn()`` w.r.t. ``params``,
+    with their convergence.
 
     Lanczos from a seeded random start, stopped when each of the top ``k`` Ritz values has a
     residual ``||H y - theta y|| <= tol * max|theta|`` (an eigenvalue lies within that residual), or
     after ``max_iter`` Hessian-vector products, or when the Krylov space is the whole space (exact).
-    Returns them in descending order. An eigenvalue of exact multiplicity m > 1 is seen once until
-    the Krylov space is exhausted. Parameters are not modified.
+    An eigenvalue of exact multiplicity m > 1 is seen once until the Krylov space is exhausted.
+    Parameters are not modified.
     """
     ps = param_list(params)
     n = sum(p.numel() for p in ps)
@@ -119,16 +132,32 @@ def hessian_top_eigenvalues(
     gen = generator(seed)
     matvec = hvp_operator(loss_fn, ps)
     start = flatten(random_like(ps, gen))
-    top: np.ndarray = np.zeros(0)
+    top, residual, converged, steps = np.zeros(0), np.zeros(0), False, 0
     for alpha, beta, beta_next in lanczos(matvec, start, max_iter, gen):
-        if len(alpha) < k:
+        steps = len(alpha)
+        if steps < k:
             continue
         theta, s = np.linalg.eigh(_tridiagonal(alpha, beta))
         top = theta[::-1][:k]
         residual = beta_next * np.abs(s[-1, ::-1][:k])
-        if np.all(residual <= tol * max(np.abs(theta).max(), 1e-30)):
+        converged = bool(np.all(residual <= tol * max(np.abs(theta).max(), 1e-30)))
+        if converged:
             break
-    return [float(x) for x in top]
+    # the whole space spanned: the Ritz values are the eigenvalues
+    converged = converged or steps == n
+    return TopEigen([float(x) for x in top], [float(x) for x in residual], steps, converged)
+
+
+def hessian_top_eigenvalues(
+    loss_fn: LossFn,
+    params: ParamsLike,
+    k: int = 1,
+    max_iter: int = 100,
+    tol: float = 1e-4,
+    seed: int = 0,
+) -> list[float]:
+    """The values of :func:`hessian_top_eigen`, in descending order."""
+    return hessian_top_eigen(loss_fn, params, k, max_iter, tol, seed).values
 
 
 def hessian_trace(loss_fn: LossFn, params: ParamsLike, probes: int = 100, seed: int = 0) -> float:

@@ -33,7 +33,7 @@ from flatwm.agents import agent_module
 from flatwm.config import from_dict
 from flatwm.diagnostics._params import param_list
 from flatwm.diagnostics.density import density, hessian_spectrum_slq
-from flatwm.diagnostics.hessian import hessian_top_eigenvalues
+from flatwm.diagnostics.hessian import hessian_top_eigen, hessian_top_eigenvalues
 from flatwm.diagnostics.sharpness import first_order_sharpness, squared_gradient_norm
 from flatwm.diagnostics.splits import (
     Split,
@@ -89,7 +89,8 @@ def split_curvature(
     def loss() -> torch.Tensor:
         return sum(c * fn() for c, (fn, _, _) in zip(shares, parts))
 
-    top = hessian_top_eigenvalues(loss, params, k=k, max_iter=max_iter, seed=seed)
+    eigen = hessian_top_eigen(loss, params, k=k, max_iter=max_iter, seed=seed)
+    top = eigen.values
     chosen = sorted({round(i * (len(parts) - 1) / max(spread_batches - 1, 1)) for i in range(spread_batches)})
     per_batch = [hessian_top_eigenvalues(parts[i][0], params, k=1, max_iter=max_iter, seed=seed)[0] for i in chosen]
     with torch.no_grad():
@@ -101,6 +102,7 @@ def split_curvature(
         "loss": value,
         "hessian_top_eigenvalues": top,
         "lambda_max": top[0],
+        "lanczos": {"residuals": eigen.residuals, "iterations": eigen.iterations, "converged": eigen.converged},
         "per_batch_lambda_max": per_batch,
         "spread_batches": chosen,
         "per_batch_spread": {

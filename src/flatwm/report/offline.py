@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from flatwm.report import offline_figures
+from flatwm.report import offline_figures, offline_fit
 from flatwm.report.offline_figures import Group
 from flatwm.report.stats import benjamini_hochberg, holm, paired_t_test, sem
 from flatwm.train.logging import read_rows
@@ -40,6 +40,7 @@ QUANTITIES = (
     ("heldout_latent_{K}", "held-out latent err k={K}"),
     ("heldout_reward_{K}", "held-out reward err k={K}"),
     ("heldout_value_mae", "held-out value err, mean abs(Q - G)"),
+    ("heldout_value_centred_mae", "held-out value err, bias removed"),
     ("gap_consistency", "gap consistency"),
     ("gap_latent_{K}", "gap latent k={K}"),
     ("train_lambda_max", "lambda_max train"),
@@ -48,6 +49,11 @@ QUANTITIES = (
 
 
 ALPHA = 0.05
+
+# one term-mode SAM update over a plain TD-MPC2 update at the offline study's shapes (walker-run, size 1,
+# batch 64, one thread): medians 0.156 s / 0.117 s (benchmarks/results/tdmpc2_offline_shapes.json, AMD EPYC;
+# 1.27 at batch 256, the FLOP ratio 1.22 at both)
+SAM_COST = 1.34
 
 DEFINITIONS = (
     "**Definitions.** Runs: every directory with a `final.json` under the paths above, grouped by task, dataset, "
@@ -350,8 +356,11 @@ def write_summary_csv(rows: list[dict[str, Any]], path: Path) -> None:
         writer.writerows(rows)
 
 
-def report(paths: list[Path], out: Path, skip: Callable[[Path, str], None]) -> str:
-    """Write ``report.md``, ``summary.csv`` and the figures to ``out``; returns the markdown."""
+def report(paths: list[Path], out: Path, skip: Callable[[Path, str], None], sam_cost: float = SAM_COST) -> str:
+    """Write ``report.md``, ``summary.csv``, ``comparisons.csv``, ``pooled.csv`` and the figures to ``out``;
+    returns the markdown. ``sam_cost``: one SAM update's cost in plain updates (for equal compute)."""
+    if not (math.isfinite(sam_cost) and sam_cost >= 1):
+        raise ValueError(f"sam_cost must be a number >= 1 (a SAM update's cost in plain updates), got {sam_cost!r}")
     runs = find_offline_runs(paths, skip)
     if not runs:
         raise ValueError(f"no offline run (a directory with {FINAL}) at or below {', '.join(map(str, paths))}")
@@ -362,6 +371,14 @@ def report(paths: list[Path], out: Path, skip: Callable[[Path, str], None]) -> s
     head += [note] if (note := power_note(rows)) else []
     text = "# flatwm offline study\n\n" + "".join(f"{h}\n\n" for h in head) + markdown(rows, runs)
     text += "\n" + convergence_markdown(runs)
+    K = min(r.open_loop for r in runs)
+    labels = {_key(c, K): _key(label, K) for c, label in QUANTITIES}
+    fit_text, fit_rows = offline_fit.markdown(
+        runs, [offline_fit.HELD, f"heldout_latent_{K}"], list(labels), labels, sam_cost
+    )
+    text += "\n" + fit_text
+    for name, table in fit_rows.items():
+        write_summary_csv(table, out / f"{name}.csv")
     try:
         for p in offline_figures.figures(runs, out):
             text += f"\n![{p.stem}]({p.name})\n"

@@ -1,4 +1,4 @@
-"""The paper's statistics in numpy: SEM, paired t-tests, Fisher's method, Holm's and
+"""The paper's statistics in numpy: SEM, paired t-tests and their power, Fisher's method, Holm's and
 Benjamini-Hochberg's adjustments for multiple tests, gains, and the Atari aggregates (human-normalised scores, IQM, stratified bootstrap CIs, probability of improvement).
 
 Every random draw comes from an explicit ``numpy.random.Generator``.
@@ -65,6 +65,34 @@ def paired_t_test(treated: Sequence[float], control: Sequence[float]) -> tuple[f
         return (math.copysign(math.inf, d.mean()) if d.mean() else math.nan), (0.0 if d.mean() > 0 else 1.0)
     t = float(d.mean() / (sd / math.sqrt(len(d))))
     return t, _t_sf(t, len(d) - 1)
+
+
+def t_quantile(q: float, df: int) -> float:
+    """The ``q`` quantile of Student's t with ``df`` degrees of freedom (bisection on :func:`_t_sf`)."""
+    if not (0 < q < 1 and df >= 1):
+        raise ValueError(f"t_quantile needs 0 < q < 1 and df >= 1, got q={q!r}, df={df!r}")
+    lo, hi = -1e3, 1e3
+    for _ in range(200):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if 1 - _t_sf(mid, df) < q else (lo, mid)
+    return (lo + hi) / 2
+
+
+def smallest_detectable_difference(differences: Sequence[float], alpha: float = 0.05, power: float = 0.8) -> float:
+    """The smallest true mean difference a one-tailed paired t-test at ``alpha`` detects with
+    probability ``power``, given n paired ``differences`` whose spread is taken as the true one:
+    ``(t_{1-alpha, n-1} + t_{power, n-1}) * sd / sqrt(n)`` (the usual central-t approximation of the
+    noncentral t; NaN for fewer than two differences)."""
+    d = np.asarray(differences, dtype=float)
+    if len(d) < 2:
+        return math.nan
+    df = len(d) - 1
+    return float((t_quantile(1 - alpha, df) + t_quantile(power, df)) * d.std(ddof=1) / math.sqrt(len(d)))
+
+
+def two_tailed(t: float, p_upper: float) -> float:
+    """The two-tailed p of a t-test from its one-tailed (upper) p; 1 where ``t`` is NaN (no difference)."""
+    return 1.0 if math.isnan(t) else min(1.0, 2 * min(p_upper, 1 - p_upper))
 
 
 def fisher_combined(p_values: Sequence[float]) -> tuple[float, float]:

@@ -200,7 +200,7 @@ class OfflineTrainer:
         return row
 
     def curvature(self) -> dict[str, float]:
-        from flatwm.diagnostics.hessian import hessian_top_eigenvalues
+        from flatwm.diagnostics.hessian import hessian_top_eigen
         from flatwm.diagnostics.sharpness import first_order_sharpness, squared_gradient_norm
 
         cfg, agent = self.cfg, self.agent
@@ -208,7 +208,10 @@ class OfflineTrainer:
         out: dict[str, float] = {}
         for name, w in self.curvature_windows.items():
             loss, params = _consistency_loss(agent, w)
-            out[f"{name}_lambda_max"] = hessian_top_eigenvalues(loss, params, k=1, max_iter=cfg.lanczos_iter)[0]
+            top = hessian_top_eigen(loss, params, k=1, max_iter=cfg.lanczos_iter)
+            out[f"{name}_lambda_max"] = top.values[0]
+            out[f"{name}_lanczos_residual"] = top.residuals[0]
+            out[f"{name}_lanczos_iter"] = top.iterations
             out[f"{name}_grad_sq"] = squared_gradient_norm(loss, params)
             for rho in radii:
                 out[f"{name}_r1_{rho:g}"] = first_order_sharpness(loss, params, rho, steps=cfg.r1_steps)
