@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 
 from flatwm.agents.tdmpc2 import TDMPC2Agent, TDMPC2Config
-from flatwm.config import ConfigError, build
+from flatwm.config import ConfigError, build, from_dict, to_dict
 from flatwm.diagnostics.heldout import (
     discounted_returns,
     evenly,
@@ -160,6 +160,10 @@ def test_offline_config_refuses_the_online_loops_keys_and_a_dataset_it_cannot_fi
         build(OfflineConfig, {**base, "heldout_episodes": 0})
     cfg = build(OfflineConfig, {**base, "dataset": "planned"})
     assert str(cfg.dataset_file()) == "d/dmc-cartpole-swingup/planned.pt"
+    # a saved config (buffer_size resolved to the suite's) is rebuilt as it was; another size is still refused
+    assert from_dict(OfflineConfig, to_dict(cfg)) == cfg
+    with pytest.raises(ConfigError, match=r"buffer_size=5: an offline run counts updates"):
+        build(OfflineConfig, {**base, "buffer_size": 5})
 
 
 def test_split_by_episode_holds_out_the_last_ones_and_refuses_to_hold_out_everything() -> None:

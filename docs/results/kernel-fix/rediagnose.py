@@ -12,6 +12,16 @@ from the earlier one, computed in a scratch copy of the run, so that neither ove
 Only finished runs are diagnosed, and a run whose two files both exist is skipped, so the script
 can run beside the sweep and again after it. ``--summary`` writes the CSV
 of both versions' numbers side by side (``bias.csv`` beside this script by default).
+
+``--offline`` takes ``flatwm offline`` runs instead (a ``final.json`` and the final ``checkpoint.pt``):
+each version measures the run's end-of-training curvature again (lambda_max and R1 on both splits,
+as ``flatwm offline`` does after its last update) into ``curvature.json`` and
+``curvature_biased.json``; the fixed version's numbers are checked against the run's own
+``final.json``, which the same code wrote. Run it from the directory the runs' ``data_dir`` is
+relative to (the repository root for the study's runs)::
+
+    python docs/results/kernel-fix/rediagnose.py RUNS --offline --old-src /path/worktree-b635f1a/src \
+        --summary docs/results/kernel-fix/bias-walker-3000.csv
 """
 
 from __future__ import annotations
@@ -60,9 +70,74 @@ def diagnose(run: Path, old_src: Path, args: list[str]) -> str:
     return str(run)
 
 
+# measures one offline run's end-of-training curvature in a scratch directory (the run's own files are
+# only read) and prints it as JSON; run with each version's src first on sys.path
+OFFLINE_CURVATURE = """
+import json, sys, tempfile
+from pathlib import Path
+from flatwm.config import from_dict
+from flatwm.train import checkpoint
+from flatwm.train.offline import ONLINE_ONLY, OfflineConfig, OfflineTrainer
+run = Path(sys.argv[1])
+state = checkpoint.load(run / checkpoint.CHECKPOINT)
+# the online loop's keys at their defaults (b635f1a refuses a saved config's resolved buffer_size)
+saved = {k: v for k, v in state["config"].items() if k not in NEWER_KEYS + ONLINE_ONLY}
+cfg = from_dict(OfflineConfig, saved)
+with tempfile.TemporaryDirectory() as tmp:
+    trainer = OfflineTrainer(cfg, Path(tmp))
+    trainer.agent.load_state_dict(state["agent"])
+    trainer.agent.model.eval()
+    print(json.dumps(trainer.curvature()))
+"""
+
+
+def offline_runs_under(root: Path) -> list[Path]:
+    """The finished offline runs below ``root`` that kept their checkpoint."""
+    return sorted(p.parent for p in root.rglob("final.json") if (p.parent / "checkpoint.pt").exists())
+
+
+def remeasure_offline(run: Path, old_src: Path) -> str:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    code = f"NEWER_KEYS = {NEWER_KEYS!r}\n" + OFFLINE_CURVATURE
+    for name, src in (("curvature.json", None), ("curvature_biased.json", old_src)):
+        if (run / name).exists():
+            continue
+        run_env = env if src is None else {**env, "PYTHONPATH": str(src)}
+        out = subprocess.run(
+            [sys.executable, "-c", code, str(run)], env=run_env, check=True, capture_output=True, text=True
+        )
+        (run / name).write_text(json.dumps(json.loads(out.stdout.strip().splitlines()[-1]), indent=2) + "\n")
+    return str(run)
+
+
+def offline_rows(root: Path) -> list[dict[str, Any]]:
+    out = []
+    for run in offline_runs_under(root):
+        try:
+            fixed = json.loads((run / "curvature.json").read_text())
+            biased = json.loads((run / "curvature_biased.json").read_text())
+        except FileNotFoundError:
+            continue
+        logged = json.loads((run / "final.json").read_text())["last"]
+        for key in sorted(k for k in fixed if "lambda_max" in k or "_r1_" in k):
+            a, b = fixed[key], biased[key]
+            out.append(
+                {
+                    "run": str(run.relative_to(root)),
+                    "quantity": key,
+                    "exact": a,
+                    "biased": b,
+                    "bias_rel": b / a - 1 if a else float("nan"),
+                    # the run's own end-of-training value, written by the same (fixed) code
+                    "logged": float(logged[key]) if key in logged and logged[key] != "" else float("nan"),
+                }
+            )
+    return out
+
+
 # run config keys that came into flatwm after the earlier version, which would refuse them: each
 # only changes how a run computes, not what (cpu_kernels: the eager blocks or the fused ones)
-NEWER_KEYS = ("cpu_kernels",)
+NEWER_KEYS = ("cpu_kernels", "preempt_signal")
 
 
 def _without_newer_keys(run: Path, copy: Path) -> None:
@@ -112,9 +187,24 @@ def main() -> None:
     parser.add_argument("--old-src", type=Path, required=True, help="the earlier flatwm's src folder")
     parser.add_argument("--workers", type=int, default=2, help="runs diagnosed at a time")
     parser.add_argument("--summary", type=Path, default=HERE / "bias.csv", help="where the side-by-side CSV goes")
+    parser.add_argument("--offline", action="store_true", help="the runs are flatwm offline runs (see above)")
     args = parser.parse_args(own)
     if not (args.old_src / "flatwm").is_dir():
         parser.error(f"--old-src {args.old_src}: no flatwm package there (give a worktree's src folder)")
+    if args.offline:
+        runs = offline_runs_under(args.runs)
+        if not runs:
+            parser.error(f"{args.runs}: no offline run (final.json beside a checkpoint.pt) under it")
+        with ThreadPoolExecutor(args.workers) as pool:
+            for done in pool.map(lambda r: remeasure_offline(r, args.old_src), runs):
+                print(f"measured {done}", flush=True)
+        table = offline_rows(args.runs)
+        with args.summary.open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=["run", "quantity", "exact", "biased", "bias_rel", "logged"])
+            writer.writeheader()
+            writer.writerows(table)
+        print(f"wrote {args.summary} ({len(table)} rows)")
+        return
     runs = runs_under(args.runs)
     if not runs:
         parser.error(f"{args.runs}: no run directory with a checkpoint.pt under it")

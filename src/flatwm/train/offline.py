@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from flatwm.agents.tdmpc2 import TDMPC2Config, make_agent
+from flatwm.agents.tdmpc2_config import BUFFER_SIZE, task_suite
 from flatwm.buffers import EpisodeBuffer, datasets
 from flatwm.config import ConfigError, at_least, build, check_ranges, option, parse_signals, to_dict
 from flatwm.diagnostics.heldout import Windows, fixed_windows, rollout_errors, value_errors
@@ -84,7 +85,13 @@ class OfflineConfig(TDMPC2Config):
 
     def __post_init__(self) -> None:
         defaults = {f: getattr(TDMPC2Config, f, None) for f in ONLINE_ONLY}
-        changed = [f"{k}={getattr(self, k)!r}" for k, v in defaults.items() if v is not None and getattr(self, k) != v]
+        # a saved config holds buffer_size resolved from its default -1 to the suite's: that is no change
+        resolved = {"buffer_size": BUFFER_SIZE.get(task_suite(self.task, self.suite))}
+        changed = [
+            f"{k}={getattr(self, k)!r}"
+            for k, v in defaults.items()
+            if v is not None and getattr(self, k) not in (v, resolved.get(k, v))
+        ]
         if changed:
             raise ConfigError(
                 f"{', '.join(changed)}: an offline run counts updates (updates=..., log_freq=...); "
