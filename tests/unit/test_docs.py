@@ -1,10 +1,13 @@
 """The front page and the docs: every relative link resolves, the docs index links every page,
-the README stays a front page, and every `flatwm` command the README shows parses."""
+the README stays a front page, every `flatwm` command the README shows parses, and the offline
+study's write-up says what its raw runs give."""
 
 from __future__ import annotations
 
 import re
 import shlex
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -65,3 +68,11 @@ def test_every_readme_command_parses() -> None:
         args = parser.parse_args(argv)  # argparse exits (SystemExit) on a command it cannot parse
         if argv[0] == "train" and "--help" not in argv:
             _config(args.overrides)
+
+
+def test_the_offline_studys_tables_and_quoted_figures_are_what_its_raw_runs_give() -> None:
+    pytest.importorskip("scipy.stats")
+    script = ROOT / "docs" / "results" / "offline-mechanism" / "check_numbers.py"
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "0 mismatches" in done.stdout
