@@ -37,8 +37,9 @@ def run(
     (d / "config.json").write_text(json.dumps(cfg))
     (d / "eval.csv").write_text(f"step,episode_reward,seed\n0,1.0,{seed}\n1000,{ret},{seed}\n")
     (d / "value_error.csv").write_text(
-        "step,episode,v_hat,v_mc,abs_error\n"
-        f"0,0,1.0,3.0,2.0\n1000,0,{ret / 10},{ret / 10 + seed},{seed}\n1000,1,{ret / 10},{ret / 10 + 3 * seed},{3 * seed}\n"
+        "step,episode,v_hat,v_mc,abs_error,centred_mae_states\n"
+        f"0,0,1.0,3.0,2.0,1.0\n1000,0,{ret / 10},{ret / 10 + seed},{seed},{seed * (0.5 if rho else 1.0)}\n"
+        f"1000,1,{ret / 10},{ret / 10 + 3 * seed},{3 * seed},{seed * (0.5 if rho else 1.0)}\n"
     )
     (d / "train.csv").write_text(f"step,steps_per_second\n500,{2 * sps}\n1000,{sps}\n")
     if lam is not None:
@@ -105,6 +106,10 @@ def test_hessian_value_error_and_overhead(runs: Path, tmp_path: Path) -> None:
     # every method's error is 2 * seed: paired by seed, SAM ties the baseline on every seed
     assert "abs(V - V-hat) at each method's last common evaluation step, tdmpc2_sam against tdmpc2" in text
     assert "| dmc/humanoid-run | 5e-07 | 0 | undefined (every seed tied) | 1.000 | 2 |" in text
+    # the error along episodes with the bias removed: half the baseline's on every seed
+    assert "**mean abs(e - mean e) along each episode, e = V-hat(s_t) - G_t" in text
+    assert f"| dmc/humanoid-run | tdmpc2 | 1000 | 2 | 1.500 ± {sem([1.0, 2.0]):.3f} |" in text
+    assert "mean abs(e - mean e) along episodes at each method's last common evaluation step" in text
     text = overhead_section(records, "tdmpc2_sam", "tdmpc2")
     assert "| dmc/humanoid-run | 0.1000 | 0.1250 | 1.25x |" in text
     # a run that stopped short of its budget has not paid its share of updates: it is left out

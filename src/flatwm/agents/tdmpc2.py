@@ -135,6 +135,20 @@ class TDMPC2Agent:
         _, info = self.model.pi(z)
         return float(self.model.two_hot.decode(self.model.Q(z, info["mean"])).mean())
 
+    @torch.no_grad()
+    def value_estimates(self, obs: Tensor) -> Tensor:
+        """V-hat of each of a batch of observations (B, ...) -> (B,), float64 on the CPU. The encoder
+        has no memory, so an episode's states can be valued after it, all at once. The policy's noise
+        draws are undone, so valuing leaves every later random draw of the run as it was."""
+        out = []
+        with torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else []):
+            for chunk in obs.split(512):
+                z = self.model.encode(chunk.to(self.device, torch.float32))
+                _, info = self.model.pi(z)
+                q = self.model.two_hot.decode(self.model.Q(z, info["mean"]))  # (heads, B, 1)
+                out.append(q.mean(0).reshape(-1).double().cpu())
+        return torch.cat(out)
+
     # ---- learning -------------------------------------------------------------------------
 
     def _params(self, components: tuple[str, ...]) -> dict[str, Tensor]:

@@ -124,19 +124,38 @@ def discounted_returns(rewards: np.ndarray, discount: float) -> np.ndarray:
     return out[:-1]
 
 
+VALUE_TAIL = 0.05  # a cut return counts where the part it lacks weighs at most this: gamma^(T - t) <= 0.05
+
+
+def complete_starts(length: int, terminated: bool, discount: float, tail: float) -> int:
+    """How many of an episode's ``length`` starts have a return complete to within ``tail``: all
+    of them when it terminated, else those with ``discount^(length - t) <= tail``."""
+    if not 0 < tail < 1:
+        raise ValueError(f"tail must be in (0, 1), got {tail!r}")
+    if terminated or length == 0:
+        return length
+    need = math.ceil(math.log(tail) / math.log(discount)) if discount < 1 else math.inf
+    return max(0, int(length - need + 1)) if need != math.inf else 0
+
+
+def error_summary(errors: np.ndarray) -> dict[str, float]:
+    """Mean |e|, the bias mean e, and mean |e - mean e| (the error with the bias removed)."""
+    if len(errors) == 0:
+        return {"mae": math.nan, "bias": math.nan, "centred_mae": math.nan}
+    bias = float(errors.mean())
+    return {"mae": float(np.abs(errors).mean()), "bias": bias, "centred_mae": float(np.abs(errors - bias).mean())}
+
+
 def value_starts(episodes: list[dict[str, Tensor]], discount: float, tail: float) -> list[tuple[int, int, float]]:
     """``(episode, t, G_t)`` for every start whose return is complete or cut where its remaining
     weight ``discount^(T - t)`` is at most ``tail``."""
-    if not 0 < tail < 1:
-        raise ValueError(f"tail must be in (0, 1), got {tail!r}")
-    need = math.ceil(math.log(tail) / math.log(discount)) if discount < 1 else math.inf
     out = []
     for e, ep in enumerate(episodes):
         rewards = ep["reward"][1:].double().numpy()
         T = len(rewards)
-        complete = T > 0 and float(ep["terminated"][-1]) > 0.5
+        n = complete_starts(T, T > 0 and float(ep["terminated"][-1]) > 0.5, discount, tail)
         g = discounted_returns(rewards, discount)
-        out += [(e, t, float(g[t])) for t in range(T) if complete or T - t >= need]
+        out += [(e, t, float(g[t])) for t in range(n)]
     return out
 
 
@@ -170,12 +189,12 @@ def value_errors(agent, episodes: list[dict[str, Tensor]], tail: float, count: i
         .double()
         .cpu()
     )
-    error = q - g
+    summary = error_summary((q - g).numpy())
     return {
-        "value_mae": float(error.abs().mean()),
-        "value_bias": float(error.mean()),
+        "value_mae": summary["mae"],
+        "value_bias": summary["bias"],
         # an offset shared by every start hides any change in how well Q ranks states: without it
-        "value_centred_mae": float((error - error.mean()).abs().mean()),
+        "value_centred_mae": summary["centred_mae"],
         "value_return_scale": float(g.abs().mean()),
         "value_starts": len(chosen),
     }

@@ -311,40 +311,53 @@ def _theorem_lines(
 # ---- value error ------------------------------------------------------------------------------
 
 
+# (value_error.csv column, its name in a test's caption, what it is); the second only where the agent
+# values every state it visits (TD-MPC2)
+VALUE_MEASURES = (
+    ("abs_error", "abs(V - V-hat)", "abs(V - V-hat) at each episode's first state"),
+    (
+        "centred_mae_states",
+        "mean abs(e - mean e) along episodes",
+        "mean abs(e - mean e) along each episode, e = V-hat(s_t) - G_t over the starts with a complete return "
+        "(the error with the episode's bias removed)",
+    ),
+)
+
+
 def value_error_section(
     records: list[RunRecord], out: Path | None, treated: str = "tdmpc2_sam", control: str = "tdmpc2"
 ) -> str:
-    """Mean |V - V-hat| per task and method at the last common evaluation step, paired tests by
-    seed, and the figures."""
+    """Per value-error measure (``VALUE_MEASURES``): the mean over evaluation episodes per task and
+    method at the last common evaluation step, paired tests by seed; and the figures."""
     with_values = [r for r in records if r.value_errors]
     if not with_values:
         return ""
-    lines = [
-        "## Value error",
-        "",
-        "| task | method | step | runs | mean abs(V - V-hat) (mean ± SEM over runs) |",
-        "|---|---|---|---|---|",
-    ]
+    lines = ["## Value error", ""]
     groups: dict[tuple[str, str], list[RunRecord]] = defaultdict(list)
     for r in with_values:
         groups[(r.task, r.method)].append(r)
-    paired: dict[tuple[str, str, float], dict[int, float]] = defaultdict(dict)
-    for (task, method), runs in sorted(groups.items()):
-        steps = set.intersection(*({int(v["step"]) for v in r.value_errors} for r in runs))
-        if not steps:
+    for key, name, what in VALUE_MEASURES:
+        if not any(key in v for r in with_values for v in r.value_errors):
             continue
-        at = max(steps)
-        per_run = [float(np.mean([v["abs_error"] for v in r.value_errors if int(v["step"]) == at])) for r in runs]
-        lines.append(f"| {task} | {method} | {at} | {len(runs)} | {_spread(per_run)} |")
-        for r, e in zip(runs, per_run):
-            paired[(task, method, float(r.sam.get("rho") or 0.0))][r.seed] = e
-    lines += _paired_table(
-        paired_rows(paired, treated, control, lower_is_better=True),
-        treated,
-        control,
-        "abs(V - V-hat) at each method's last common evaluation step",
-        "closer",
-    )
+        lines += [f"**{what}**", "", "| task | method | step | runs | mean ± SEM over runs |", "|---|---|---|---|---|"]
+        paired: dict[tuple[str, str, float], dict[int, float]] = defaultdict(dict)
+        for (task, method), runs in sorted(groups.items()):
+            steps = set.intersection(*({int(v["step"]) for v in r.value_errors if key in v} for r in runs))
+            if not steps:
+                continue
+            at = max(steps)
+            per_run = [float(np.mean([v[key] for v in r.value_errors if int(v["step"]) == at])) for r in runs]
+            lines.append(f"| {task} | {method} | {at} | {len(runs)} | {_spread(per_run)} |")
+            for r, e in zip(runs, per_run):
+                paired[(task, method, float(r.sam.get("rho") or 0.0))][r.seed] = e
+        lines += _paired_table(
+            paired_rows(paired, treated, control, lower_is_better=True),
+            treated,
+            control,
+            f"{name} at each method's last common evaluation step",
+            "closer",
+        )
+        lines.append("")
     if out is not None:
         from flatwm.report import plots
 

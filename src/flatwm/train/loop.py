@@ -32,6 +32,7 @@ from flatwm import __version__
 from flatwm.buffers import EpisodeBuffer
 from flatwm.buffers.datasets import entry, stack
 from flatwm.config import RunConfig, parse_signals, to_dict
+from flatwm.diagnostics.heldout import VALUE_TAIL, complete_starts, discounted_returns, error_summary
 from flatwm.envs import Env
 from flatwm.envs.base import can_snapshot
 from flatwm.nn import cpu_kernels
@@ -136,19 +137,28 @@ def evaluate(
     record: list[dict[str, Tensor]] | None = None,
     tick: Callable[[], Any] | None = None,
 ) -> tuple[dict[str, float], list[dict[str, float]]]:
-    """Greedy episodes; also each episode's V-hat(s0) against its discounted return. With ``video``,
-    the first episode is rendered and written there as an MP4; with ``record``, each episode is
-    appended to it as the replay stores one; ``tick`` is called after each decision."""
+    """Greedy episodes; also each episode's V-hat(s0) against its discounted return, and, for an agent
+    that values states without memory (``value_estimates``), V-hat(s_t) against the discounted return
+    from t at every start whose return is complete to within ``VALUE_TAIL`` (the error's mean |e|,
+    bias and mean |e - bias| over the episodes' starts together). With ``video``, the first episode is
+    rendered and written there as an MP4; with ``record``, each episode is appended to it as the replay
+    stores one; ``tick`` is called after each decision."""
     returns, successes, lengths, values = [], [], [], []
+    along = hasattr(agent, "value_estimates")
+    state_errors: list[np.ndarray] = []
     for i in range(episodes):
         obs, done, ret, mc, scale, t = env.reset(), False, 0.0, 0.0, 1.0, 0
         frames = [env.render()] if video is not None and i == 0 else None  # type: ignore[attr-defined]
         entries = [] if record is None else [entry(obs, torch.full((env.action_dim,), math.nan), math.nan, math.nan)]
         v_hat = agent.value_estimate(obs)
         info: dict[str, float] = {}
+        visited, rewards = [obs], []
         while not done:
             action = agent.act(obs, t0=t == 0, eval_mode=True)
             obs, reward, done, info = env.step(action)
+            if along:
+                visited.append(obs)
+                rewards.append(reward)
             if record is not None:
                 entries.append(entry(obs, action, reward, info.get("terminated", 0.0)))
             if tick is not None:
@@ -166,7 +176,14 @@ def evaluate(
         returns.append(ret)
         successes.append(info.get("success", 0.0))
         lengths.append(t)
-        values.append({"episode": i, "v_hat": v_hat, "v_mc": mc, "abs_error": abs(v_hat - mc)})
+        row = {"episode": i, "v_hat": v_hat, "v_mc": mc, "abs_error": abs(v_hat - mc)}
+        if along:
+            n = complete_starts(t, bool(info.get("terminated", 0.0)), discount, VALUE_TAIL)
+            g = discounted_returns(np.asarray(rewards, dtype=np.float64), discount)[:n]
+            errors = (agent.value_estimates(torch.stack(visited[:n])).numpy() - g) if n else np.zeros(0)  # type: ignore[attr-defined]
+            state_errors.append(errors)
+            row |= {"states": n, **{f"{k}_states": v for k, v in error_summary(errors).items()}}
+        values.append(row)
     summary = {
         "episode_reward": float(np.mean(returns)),
         "episode_reward_std": float(np.std(returns)),
@@ -174,6 +191,10 @@ def evaluate(
         "episode_length": float(np.mean(lengths)),
         "value_abs_error": float(np.mean([v["abs_error"] for v in values])),
     }
+    if along:
+        pooled = np.concatenate(state_errors) if state_errors else np.zeros(0)
+        summary |= {f"value_{k}_states": v for k, v in error_summary(pooled).items()}
+        summary["value_states"] = len(pooled)
     if hasattr(env, "human_normalised"):  # Atari: the human-normalised score of the mean return
         summary["episode_hns"] = float(env.human_normalised(summary["episode_reward"]))
     return summary, values
