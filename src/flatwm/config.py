@@ -220,6 +220,12 @@ class RunConfig:
     checkpoint_freq: int = option(
         100_000, "checkpoint every this many steps (at episode boundaries); 0: only at the end"
     )
+    keep_checkpoints: list[int] = option(
+        [],
+        "steps at which a copy of the checkpoint is kept as checkpoint_<step>.pt (written at the first checkpoint "
+        "point at or after each: an episode boundary for TD-MPC2), e.g. to diagnose training at several points "
+        "(flatwm diagnose --checkpoint checkpoint_<step>.pt)",
+    )
     save_buffer: bool = option(True, "include the replay buffer in checkpoints (needed for an exact resume)")
     resume: bool = option(False, "continue the run in run_dir from its last checkpoint")
     device: str = option("auto", "auto (cuda when available), cpu, cuda or cuda:N")
@@ -272,6 +278,9 @@ class RunConfig:
             },
         )
         parse_signals(self.preempt_signal)
+        bad = [k for k in self.keep_checkpoints if not (isinstance(k, int) and not isinstance(k, bool) and k >= 1)]
+        if bad:
+            raise ConfigError(f"keep_checkpoints must be steps >= 1 (integers), got {bad}")
         if not self.exp_name:
             raise ConfigError("exp_name must not be empty (it names the default run directory)")
         from flatwm.envs.registry import SUITES  # an unknown suite is refused when the task is made, with the nearest

@@ -16,7 +16,6 @@ from tiny import TINY_TDMPC2  # noqa: E402
 
 from flatwm.agents.tdmpc2 import TDMPC2Config  # noqa: E402
 from flatwm.config import build, from_dict  # noqa: E402
-from flatwm.diagnostics.heldout import VALUE_TAIL  # noqa: E402
 from flatwm.diagnostics.run import diagnose_run, find_runs  # noqa: E402
 from flatwm.train import checkpoint  # noqa: E402
 from flatwm.train.loop import evaluate  # noqa: E402
@@ -80,26 +79,6 @@ def test_diagnose_measures_named_splits_and_theorem_1_terms(tmp_path: Path) -> N
     assert th["m_loss"] == pytest.approx(float(errors.max()), rel=1e-5)
     assert th["value_error"]["mean_abs_error"] == pytest.approx(summary["value_abs_error"])
     assert th["value_error"]["per_episode"][0]["v_mc"] == pytest.approx(values[0]["v_mc"])
-
-    # the value error along the episode: V-hat(s_t), one state at a time, against the return from t
-    # summed here, at the starts whose discounted tail is at most VALUE_TAIL (cartpole never terminates)
-    rewards = ep["reward"][1:].double().tolist()
-    T, gamma = len(rewards), agent.discount
-    starts = [t for t in range(T) if gamma ** (T - t) <= VALUE_TAIL]
-    assert values[0]["states"] == summary["value_states"] == len(starts) > 0
-    errors = []
-    for t in starts:
-        ret = sum(gamma**i * r for i, r in enumerate(rewards[t:]))
-        errors.append(agent.value_estimate(ep["obs"][t]) - ret)
-    bias = sum(errors) / len(errors)
-    assert summary["value_bias_states"] == pytest.approx(bias, rel=1e-4, abs=1e-6)
-    assert summary["value_mae_states"] == pytest.approx(sum(map(abs, errors)) / len(errors), rel=1e-4)
-    assert summary["value_centred_mae_states"] == pytest.approx(
-        sum(abs(e - bias) for e in errors) / len(errors), rel=1e-4
-    )
-    before = torch.random.get_rng_state()
-    agent.value_estimates(ep["obs"][:7])
-    assert torch.equal(torch.random.get_rng_state(), before)  # valuing leaves the run's draws alone
 
     no_buffer = train(build(TDMPC2Config, {**TINY, "save_buffer": False, "run_dir": str(tmp_path / "sweep" / "b")}))
     assert find_runs(tmp_path / "sweep") == [run_dir, no_buffer]

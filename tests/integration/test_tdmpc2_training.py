@@ -162,15 +162,22 @@ def test_killed_run_resumes_to_the_same_result(
 
     monkeypatch.setattr(TDMPC2Agent, "update", dies)
     with pytest.raises(KeyboardInterrupt):
-        train(short(tmp_path / "cut"))
+        train(short(tmp_path / "cut", keep_checkpoints=[60]))
     monkeypatch.setattr(TDMPC2Agent, "update", original)
     cut = tmp_path / "cut"
     assert checkpoint.load(cut / checkpoint.CHECKPOINT)["loop"]["step"] == 100
     assert [r["step"] for r in rows(cut / "eval.csv")] == ["0", "50", "100"]  # written after the checkpoint
+    # a kept copy is written at the first episode boundary at or after its step (episodes end every 50)
+    assert checkpoint.load(cut / "checkpoint_60.pt")["loop"]["step"] == 100
 
     with pytest.raises(FileExistsError, match="resume=true"):
         train(short(cut))
-    train(short(cut, resume=True))
+    # keep_checkpoints may change on resume: a copy already kept stays, one not yet reached is kept later;
+    # and keeping copies changes nothing the run computes (the results below equal the whole run's)
+    kept = (cut / "checkpoint_60.pt").read_bytes()
+    train(short(cut, resume=True, keep_checkpoints=[60, 120]))
+    assert (cut / "checkpoint_60.pt").read_bytes() == kept
+    assert checkpoint.load(cut / "checkpoint_120.pt")["loop"]["step"] == 150
     assert rows(cut / "eval.csv") == rows(whole / "eval.csv")
     assert rows(cut / "value_error.csv") == rows(whole / "value_error.csv")
     assert rows(cut / "train.csv") == rows(whole / "train.csv")
@@ -178,6 +185,55 @@ def test_killed_run_resumes_to_the_same_result(
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
     with pytest.raises(ValueError, match="differs from the checkpoint"):
         train(short(cut, resume=True, lr=1e-3))
+
+    # a kept copy is diagnosed on its own, into its own file
+    from flatwm.diagnostics.run import diagnose_run, find_runs
+
+    assert find_runs(tmp_path, "checkpoint_60.pt") == [cut]
+    r = diagnose_run(cut, k=1, max_iter=3, theorem_episodes=0, spread_batches=1, checkpoint_name="checkpoint_60.pt")
+    saved = json.loads((cut / "diagnostics_60.json").read_text())
+    assert saved["checkpoint"] == "checkpoint_60.pt" and saved["step"] == 100 == r["step"]
+    assert not (cut / "diagnostics.json").exists()
+    assert cli.main(["diagnose", str(cut), "--checkpoint", "../checkpoint.pt"]) == 2
+
+
+def test_the_value_error_along_an_episode_is_each_states_value_against_its_return(sam_off_run: Path) -> None:
+    from flatwm.config import from_dict
+    from flatwm.diagnostics.heldout import VALUE_TAIL
+    from flatwm.train.loop import evaluate
+    from flatwm.train.run import setup
+    from flatwm.train.seeding import set_seed
+
+    state = checkpoint.load(sam_off_run / checkpoint.CHECKPOINT)
+    with episodes_cut_at("dmc", DMC_EPISODE):  # gamma 0.95 there: the last 58 starts' returns are cut short
+        env, agent, _ = setup(from_dict(TDMPC2Config, {**state["config"], "device": "cpu"}))
+        agent.load_state_dict(state["agent"])
+        agent.model.eval()
+        set_seed(0)
+        episodes: list = []
+        summary, values = evaluate(agent, env, 2, agent.discount, record=episodes)
+        env.close()
+    errors = []
+    for ep, row in zip(episodes, values):
+        rewards = ep["reward"][1:].double().tolist()
+        T, gamma = len(rewards), agent.discount
+        starts = [t for t in range(T) if gamma ** (T - t) <= VALUE_TAIL]  # dm_control never terminates
+        assert row["states"] == len(starts) > 0
+        mine = [
+            agent.value_estimate(ep["obs"][t]) - sum(gamma**i * r for i, r in enumerate(rewards[t:])) for t in starts
+        ]
+        assert row["bias_states"] == pytest.approx(sum(mine) / len(mine), rel=1e-4, abs=1e-6)
+        errors += mine
+    bias = sum(errors) / len(errors)
+    assert summary["value_states"] == len(errors)
+    assert summary["value_bias_states"] == pytest.approx(bias, rel=1e-4, abs=1e-6)
+    assert summary["value_mae_states"] == pytest.approx(sum(map(abs, errors)) / len(errors), rel=1e-4)
+    assert summary["value_centred_mae_states"] == pytest.approx(
+        sum(abs(e - bias) for e in errors) / len(errors), rel=1e-4
+    )
+    before = torch.random.get_rng_state()
+    agent.value_estimates(episodes[0]["obs"][:7])
+    assert torch.equal(torch.random.get_rng_state(), before)  # valuing leaves the run's draws alone
 
 
 def _signal_at_update(monkeypatch: pytest.MonkeyPatch, call: int, sig: int = signal.SIGTERM) -> None:

@@ -82,6 +82,7 @@ BAD_VALUES = [
     (TDMPC2Config, {"seed": -1}, "seed must be in"),
     (TDMPC2Config, {"simnorm_dim": 0}, "simnorm_dim must be >= 1"),
     (TDMPC2Config, {"divergence_guard": -1}, "divergence_guard must be >= 0"),
+    (TDMPC2Config, {"keep_checkpoints": [5000, 0]}, r"keep_checkpoints must be steps >= 1 \(integers\), got \[0\]"),
     (
         TDMPC2Config,
         {"task": "atari/Pong"},

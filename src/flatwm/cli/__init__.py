@@ -49,6 +49,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     diagnose.add_argument("path", help="a run directory, or a folder of runs (a sweep's)")
     diagnose.add_argument(
+        "--checkpoint",
+        default="checkpoint.pt",
+        help="which checkpoint of each run: checkpoint.pt (the last), or a copy keep_checkpoints kept, "
+        "checkpoint_<step>.pt (written to diagnostics_<step>.json)",
+    )
+    diagnose.add_argument(
         "--splits",
         default="train",
         help="comma-separated data splits to measure on: train (what the run trained on), common",

@@ -53,9 +53,13 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_diagnose(args: argparse.Namespace) -> int:
-    from flatwm.diagnostics.run import OUTPUT, SPLITS, diagnose_run, find_runs
+    from flatwm.diagnostics.run import SPLITS, diagnose_run, find_runs, output_name
 
-    runs = find_runs(Path(args.path))
+    if Path(args.checkpoint).name != args.checkpoint or not args.checkpoint.endswith(".pt"):
+        raise ConfigError(
+            f"--checkpoint {args.checkpoint!r}: expected a file name in the run directory, like checkpoint_5000.pt"
+        )
+    runs = find_runs(Path(args.path), args.checkpoint)
     splits = tuple(s for s in args.splits.split(",") if s)
     common = None
     if "common" in splits:
@@ -78,6 +82,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
                 theorem_episodes=args.theorem_episodes,
                 seed=args.seed,
                 spread_batches=args.spread_batches,
+                checkpoint_name=args.checkpoint,
             )
         except (ValueError, KeyError, TypeError, OSError, ImportError, RuntimeError) as err:
             # one bad run stops no other
@@ -102,7 +107,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
         else ""
     )
     print(
-        f"wrote {OUTPUT} in {done} run director{'y' if done == 1 else 'ies'} "
+        f"wrote {output_name(args.checkpoint)} in {done} run director{'y' if done == 1 else 'ies'} "
         f"(splits: {', '.join(splits)}, of {', '.join(SPLITS)}{theorem})"
         + (f"; skipped {skipped} (warnings above)" if skipped else "")
     )

@@ -56,13 +56,22 @@ SPLITS = ("train", "common")
 COMPUTABLE_PART = "the bound's computable part (Omega omitted)"
 
 
-def find_runs(path: Path) -> list[Path]:
-    """A run directory, or every run directory (one with a checkpoint) below a sweep's folder."""
-    if (path / checkpoint.CHECKPOINT).exists():
+def output_name(checkpoint_name: str = checkpoint.CHECKPOINT) -> str:
+    """Where the diagnosis of a run's ``checkpoint_name`` goes: ``diagnostics.json`` for the run's
+    checkpoint, ``diagnostics_<step>.json`` for a copy kept at a step (``checkpoint_<step>.pt``)."""
+    if checkpoint_name == checkpoint.CHECKPOINT:
+        return OUTPUT
+    stem = Path(checkpoint_name).stem
+    return f"diagnostics_{stem.removeprefix('checkpoint_')}.json"
+
+
+def find_runs(path: Path, checkpoint_name: str = checkpoint.CHECKPOINT) -> list[Path]:
+    """A run directory, or every run directory below a sweep's folder with ``checkpoint_name``."""
+    if (path / checkpoint_name).exists():
         return [path]
-    runs = sorted(p.parent for p in path.rglob(checkpoint.CHECKPOINT))
+    runs = sorted(p.parent for p in path.rglob(checkpoint_name))
     if not runs:
-        raise FileNotFoundError(f"no {checkpoint.CHECKPOINT} in {path} or below it")
+        raise FileNotFoundError(f"no {checkpoint_name} in {path} or below it")
     return runs
 
 
@@ -195,9 +204,11 @@ def diagnose_run(
     theorem_episodes: int = 1,
     seed: int = 0,
     spread_batches: int = 8,
+    checkpoint_name: str = checkpoint.CHECKPOINT,
 ) -> dict[str, Any]:
-    """Diagnose ``run_dir`` on ``splits``; ``common`` is the folder of the common datasets (one
-    file per task, collected there with ``common_episodes`` and ``common_seed`` when missing)."""
+    """Diagnose ``run_dir``'s ``checkpoint_name`` on ``splits`` into :func:`output_name`; ``common``
+    is the folder of the common datasets (one file per task, collected there with
+    ``common_episodes`` and ``common_seed`` when missing)."""
     bad = [s for s in splits if s not in SPLITS]
     if bad or not splits:
         raise ValueError(f"splits must be some of {list(SPLITS)}, got {list(splits)}")
@@ -205,7 +216,7 @@ def diagnose_run(
         raise ValueError(f"spread_batches must be an integer >= 1, got {spread_batches!r}")
     if "common" in splits and common is None:
         raise ValueError("the common split needs the folder of the common datasets (--common DIR)")
-    path = run_dir / checkpoint.CHECKPOINT
+    path = run_dir / checkpoint_name
     try:
         state = checkpoint.load(path)
     except UNREADABLE as err:
@@ -223,6 +234,7 @@ def diagnose_run(
         agent.model.eval()
         result: dict[str, Any] = {
             "run_dir": str(run_dir),
+            "checkpoint": checkpoint_name,
             "task": cfg.task,
             "seed": int(saved["seed"]),
             "step": state["loop"]["step"],
@@ -247,7 +259,9 @@ def diagnose_run(
                 split = common_split(data, cfg.horizon, cfg.batch_size, path)
             result["splits"][name] = split_curvature(agent, split, k, max_iter, seed, slq, spread_batches)
             if slq:
-                _plot_density(run_dir / f"hessian_density_{name}.png", result["splits"][name]["slq"], cfg.task, name)
+                suffix = output_name(checkpoint_name).removeprefix("diagnostics").removesuffix(".json")
+                density = run_dir / f"hessian_density_{name}{suffix}.png"
+                _plot_density(density, result["splits"][name]["slq"], cfg.task, name)
         if theorem_episodes > 0 and "episodes" not in state["buffer"]:
             result["theorem1_not_computed"] = f"Theorem 1's terms are computed for TD-MPC2 runs, not {saved['agent']}"
         elif theorem_episodes > 0:
@@ -255,7 +269,7 @@ def diagnose_run(
             result["theorem1"] = theorem_terms(agent, env, cfg, theorem_episodes, wanted, seed)
     finally:
         env.close()
-    (run_dir / OUTPUT).write_text(json.dumps(result, indent=2) + "\n")
+    (run_dir / output_name(checkpoint_name)).write_text(json.dumps(result, indent=2) + "\n")
     return result
 
 

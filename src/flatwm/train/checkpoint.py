@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import shutil
 import sys
 from collections.abc import Iterable
 from pathlib import Path
@@ -44,6 +45,28 @@ def save(path: Path, state: dict[str, Any], what: str = "checkpoint") -> None:
         if disk is not None and not isinstance(err, KeyboardInterrupt):
             kept = f"the previous {what} is kept" if path.exists() else f"there was no earlier {what}"
             raise OSError(disk.errno, f"cannot write {what} {path}: {disk.strerror}; {kept}") from None
+        raise
+
+
+def kept_name(step: int) -> str:
+    """The file name of the copy ``keep_checkpoints`` keeps for ``step``."""
+    return f"checkpoint_{step}.pt"
+
+
+def copy(src: Path, dst: Path, what: str = "checkpoint copy") -> None:
+    """Copy ``src`` to ``dst`` atomically, disk errors reported as :func:`save` reports them."""
+    tmp = dst.with_name(dst.name + ".tmp")
+    handling = sys.exc_info()[1]
+    try:
+        shutil.copyfile(src, tmp)
+        with tmp.open("rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, dst)
+    except BaseException as err:
+        tmp.unlink(missing_ok=True)
+        disk = os_error_in(err, stop=handling)
+        if disk is not None and not isinstance(err, KeyboardInterrupt):
+            raise OSError(disk.errno, f"cannot write {what} {dst}: {disk.strerror}; {src} is kept") from None
         raise
 
 
@@ -93,6 +116,7 @@ def load(path: Path, mmap: bool = False) -> dict[str, Any]:
 # is found there, so that a run moved, copied or reached by another spelling of its path resumes
 FREE_KEYS = (
     "resume",
+    "keep_checkpoints",
     "progress",
     "device",
     "threads",

@@ -287,6 +287,22 @@ def save_loop(trainer: Any, with_buffer: bool = False) -> None:
     )
 
 
+def keep_due_checkpoints(trainer: Any) -> None:
+    """Keep a copy of the checkpoint for every ``keep_checkpoints`` step reached and not yet kept
+    (a resumed run keeps those it had), checkpointing first so that the copy is of now."""
+    step, run_dir = trainer.state.step, trainer.checkpoint_path.parent
+    due = [
+        k
+        for k in sorted(set(trainer.cfg.keep_checkpoints))
+        if k <= step and not (run_dir / checkpoint.kept_name(k)).exists()
+    ]
+    if not due:
+        return
+    trainer.save()
+    for k in due:
+        checkpoint.copy(trainer.checkpoint_path, run_dir / checkpoint.kept_name(k))
+
+
 def restore_loop(trainer: Any, state_cls: type) -> Any:
     """Load ``trainer``'s checkpoint into it; returns the loop state (an instance of ``state_cls``)."""
     state = checkpoint.load(trainer.checkpoint_path)
@@ -423,6 +439,8 @@ class Trainer:
                     while s.next_checkpoint <= s.step:
                         s.next_checkpoint += cfg.checkpoint_freq
                     self.save()
+                if done:
+                    keep_due_checkpoints(self)
                 if s.step % cfg.eval_freq == 0 and (s.step > 0 or cfg.eval_first):
                     s.eval_next = True
                 if done:

@@ -18,6 +18,7 @@ Resumed with a larger ``updates``, a finished run goes on to the new budget (see
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import sys
@@ -62,6 +63,7 @@ ONLINE_ONLY = (
     "seed_steps",
     "buffer_size",
     "checkpoint_freq",
+    "keep_checkpoints",
 )
 
 
@@ -84,7 +86,11 @@ class OfflineConfig(TDMPC2Config):
     r1_steps: int = option(10, "projected-ascent steps of R1's maximisation")
 
     def __post_init__(self) -> None:
-        defaults = {f: getattr(TDMPC2Config, f, None) for f in ONLINE_ONLY}
+        defaults = {
+            f.name: f.default_factory() if f.default is dataclasses.MISSING else f.default  # type: ignore[misc]
+            for f in dataclasses.fields(TDMPC2Config)
+            if f.name in ONLINE_ONLY
+        }
         # a saved config holds buffer_size resolved from its default -1 to the suite's: that is no change
         resolved = {"buffer_size": BUFFER_SIZE.get(task_suite(self.task, self.suite))}
         changed = [

@@ -29,7 +29,14 @@ from torch import Tensor
 from flatwm.buffers import StreamBuffer
 from flatwm.train import checkpoint, threads
 from flatwm.train.logging import RunLogger
-from flatwm.train.loop import check_divergence, evaluate_and_log, open_logger, restore_loop, save_loop
+from flatwm.train.loop import (
+    check_divergence,
+    evaluate_and_log,
+    keep_due_checkpoints,
+    open_logger,
+    restore_loop,
+    save_loop,
+)
 
 
 @dataclass
@@ -105,6 +112,7 @@ class StreamTrainer:
                     while s.next_checkpoint <= s.step:
                         s.next_checkpoint += cfg.checkpoint_freq
                     self.save()
+                keep_due_checkpoints(self)
                 if s.done:
                     if s.eval_next or s.step >= cfg.steps:
                         evaluate_and_log(self, bar)
