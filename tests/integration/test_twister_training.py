@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import signal
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -19,6 +21,7 @@ from tiny import episodes_cut_at, rows, run_config  # noqa: E402
 from flatwm.agents.twister import TwisterAgent, TwisterConfig, make_agent  # noqa: E402
 from flatwm.envs.atari import AtariEnv  # noqa: E402
 from flatwm.train import checkpoint  # noqa: E402
+from flatwm.train.preempt import Preempted  # noqa: E402
 from flatwm.train.run import train  # noqa: E402
 from flatwm.train.stream import StreamTrainer  # noqa: E402
 
@@ -118,8 +121,9 @@ def test_a_run_of_short_episodes_makes_its_updates_evaluates_on_cadence_and_evic
     assert evals == [("16", "16"), ("32", "32")]
 
 
-def test_killed_run_resumes_to_the_same_result(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, sam_off_run: Path
+@pytest.mark.parametrize("how", ["killed", "preempted"])
+def test_killed_or_preempted_run_resumes_to_the_same_result(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, sam_off_run: Path, how: str
 ) -> None:
     settings = RESUMABLE
     whole = sam_off_run
@@ -130,15 +134,22 @@ def test_killed_run_resumes_to_the_same_result(
     def dies(self: TwisterAgent, batch: dict) -> dict:
         calls["n"] += 1
         if calls["n"] == 40:  # after the mid-episode checkpoint at step 32
-            raise KeyboardInterrupt("killed")
+            if how == "killed":
+                raise KeyboardInterrupt("killed")
+            os.kill(os.getpid(), signal.SIGTERM)  # the scheduler's warning: acted on after this step
         return original(self, batch)
 
     monkeypatch.setattr(TwisterAgent, "update", dies)
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(KeyboardInterrupt if how == "killed" else Preempted):
         train(config(tmp_path / "cut", **settings))
     monkeypatch.setattr(TwisterAgent, "update", original)
     cut = tmp_path / "cut"
-    assert checkpoint.load(cut / checkpoint.CHECKPOINT)["loop"]["step"] == 32
+    saved = checkpoint.load(cut / checkpoint.CHECKPOINT)["loop"]["step"]
+    if how == "killed":
+        assert saved == 32  # the last periodic checkpoint
+    else:  # checkpointed where it stopped, mid-episode (Pong's episodes outlast the run)
+        record = json.loads((cut / "preempted.json").read_text())
+        assert saved == record["step"] == 40 and record["mid_episode"] and record["signal"] == "SIGTERM"
     train(config(cut, resume=True, **settings))
     for name in ("eval.csv", "value_error.csv", "train.csv"):
         assert rows(cut / name) == rows(whole / name), name

@@ -194,3 +194,53 @@ def test_resume_ignores_how_run_dir_is_spelled_but_not_real_changes() -> None:
 def test_bench_refuses_ill_typed_values(arg: str, message: str, capsys: pytest.CaptureFixture) -> None:
     assert cli.main(["bench", "tdmpc2", arg]) == 2
     assert message in capsys.readouterr().err
+
+
+# an I/O error (EIO) cannot be made on this machine's disks, so it is injected where the bytes go
+def test_an_io_error_in_a_checkpoint_write_is_one_line_and_keeps_the_previous_one(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import errno
+
+    path = tmp_path / "checkpoint.pt"
+    checkpoint.save(path, {"config": {}, "agent": {}, "loop": {"step": 1}})
+
+    def fails_midway(obj: object, f: object) -> None:
+        f.write(b"PK\x03\x04 half a checkpoint")  # type: ignore[attr-defined]
+        raise OSError(errno.EIO, "Input/output error")
+
+    monkeypatch.setattr(checkpoint.torch, "save", fails_midway)
+    with pytest.raises(OSError) as err:
+        checkpoint.save(path, {"config": {}, "agent": {}, "loop": {"step": 2}})
+    assert err.value.errno == errno.EIO
+    assert str(err.value) == (
+        f"[Errno 5] cannot write checkpoint {path}: Input/output error; the previous checkpoint is kept"
+    )
+    monkeypatch.undo()
+    assert checkpoint.load(path)["loop"]["step"] == 1 and sorted(p.name for p in tmp_path.iterdir()) == [path.name]
+
+    monkeypatch.setattr(checkpoint.shutil, "copyfile", lambda src, dst: fails_midway(None, open(dst, "wb")))
+    with pytest.raises(OSError, match=rf"cannot write checkpoint copy {tmp_path / 'checkpoint_9.pt'}: Input/output"):
+        checkpoint.copy(path, tmp_path / "checkpoint_9.pt")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]
+
+
+def test_an_io_error_in_a_log_append_is_one_line_and_keeps_every_complete_row(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import errno
+
+    log = CSVLog(tmp_path / "train.csv")
+    log.write({"step": 1, "a": 1.0})
+    real_open = Path.open
+
+    def eio_on_append(self: Path, mode: str = "r", *args: object, **kwargs: object):  # noqa: ANN202
+        if mode == "a":
+            raise OSError(errno.EIO, "Input/output error")
+        return real_open(self, mode, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "open", eio_on_append)
+    with pytest.raises(OSError, match=r"cannot write .*train.csv: Input/output error; its complete rows are kept"):
+        log.write({"step": 2, "a": 2.0})
+    monkeypatch.undo()
+    assert CSVLog(tmp_path / "train.csv").rows() == [{"step": "1", "a": "1.0"}]

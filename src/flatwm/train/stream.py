@@ -27,7 +27,8 @@ import torch
 from torch import Tensor
 
 from flatwm.buffers import StreamBuffer
-from flatwm.train import checkpoint, threads
+from flatwm.config import parse_signals
+from flatwm.train import checkpoint, preempt, threads
 from flatwm.train.logging import RunLogger
 from flatwm.train.loop import (
     check_divergence,
@@ -80,8 +81,8 @@ class StreamTrainer:
     def _elapsed(self) -> float:
         return self.state.elapsed + time.perf_counter() - self._started
 
-    def save(self) -> None:
-        save_loop(self)
+    def save(self, with_buffer: bool = False) -> None:
+        save_loop(self, with_buffer)
 
     def restore(self) -> None:
         self.state = restore_loop(self, StreamState)
@@ -106,8 +107,14 @@ class StreamTrainer:
 
         bar = tqdm(total=cfg.steps, initial=s.step, disable=not cfg.progress, unit="step", dynamic_ncols=True)
         no_action = torch.zeros(env.action_dim)
+        guard = preempt.PreemptionGuard(parse_signals(cfg.preempt_signal))
+        guard.__enter__()
         try:
             while True:
+                if guard.requested:  # between two steps: the checkpoint holds the emulator mid-episode, exactly
+                    self.save(with_buffer=True)
+                    preempt.record(self.run_dir, guard.requested, s.step, mid_episode=not s.done)
+                    raise preempt.Preempted(guard.requested, s.step, self.checkpoint_path)
                 if cfg.checkpoint_freq > 0 and 0 < s.next_checkpoint <= s.step:
                     while s.next_checkpoint <= s.step:
                         s.next_checkpoint += cfg.checkpoint_freq
@@ -162,6 +169,7 @@ class StreamTrainer:
             s.complete = True
             self.save()
         finally:
+            guard.__exit__()
             bar.close()
             self.logger.close()
         return s
