@@ -99,3 +99,62 @@ def test_local_sweep_isolates_failures_skips_and_resumes(tmp_path: Path, monkeyp
     assert sorted(o.status for o in again) == ["complete", "skipped"]
     assert (interrupted.run_dir / "eval.csv").read_text().split("\n")[0] == stamp.split("\n")[0]
     assert checkpoint.load(interrupted.run_dir / checkpoint.CHECKPOINT)["loop"]["complete"]
+
+
+def test_a_sweep_stopped_by_sigterm_checkpoints_its_running_run_and_a_rerun_ends_as_if_uninterrupted(
+    tmp_path: Path,
+) -> None:
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import torch
+    from tiny import rows
+
+    from flatwm.train.run import train
+
+    spec = {
+        "name": "preempted",
+        "agent": "tdmpc2",
+        "tasks": [SHORT_TASK],
+        "seeds": [1, 2],
+        "variants": [{"name": "base", "overrides": {"sam.rho": 0.0}}],
+        "overrides": {**TINY, "checkpoint_freq": 0},  # nothing but the preemption's checkpoint to resume from
+    }
+    path = tmp_path / "spec.json"
+    path.write_text(json.dumps(spec))
+    runs = expand(spec, tmp_path / "out")
+    cmd = [sys.executable, "-m", "flatwm", "sweep", str(path), "--out", str(tmp_path / "out"), "--workers", "1"]
+    cmd += ["--threads", "1", "--progress-every", "0"]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), *sys.path])}
+    sweep = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = runs[0].run_dir / "train.csv"
+    try:
+        deadline = time.monotonic() + 240
+        while not (first.exists() and rows(first)):  # the seeding episode is logged: learning has begun
+            assert sweep.poll() is None and time.monotonic() < deadline, sweep.communicate()
+            time.sleep(0.2)
+        sweep.send_signal(signal.SIGTERM)
+        out, err = sweep.communicate(timeout=120)
+    finally:
+        if sweep.poll() is None:
+            sweep.kill()
+    assert sweep.returncode == 130, err
+    record = json.loads((runs[0].run_dir / "preempted.json").read_text())
+    saved = checkpoint.load(runs[0].run_dir / checkpoint.CHECKPOINT)
+    assert record["signal"] == "SIGTERM" and saved["loop"]["step"] == record["step"] and not saved["loop"]["complete"]
+    status = {s["id"]: s for s in json.loads((tmp_path / "out" / "preempted" / "status.json").read_text())}
+    assert status[runs[0].id]["status"] == status[runs[1].id]["status"] == "stopped"
+    assert "preempted by SIGTERM" in status[runs[0].id]["error"]
+    assert not runs[1].run_dir.exists()
+
+    again = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr
+    whole = train(dataclasses.replace(runs[0].config(), run_dir=str(tmp_path / "whole"), threads=1))
+    for name in ("eval.csv", "train.csv", "value_error.csv"):
+        assert rows(runs[0].run_dir / name) == rows(whole / name), name
+    wa = checkpoint.load(whole / checkpoint.CHECKPOINT)["agent"]["model"]
+    wb = checkpoint.load(runs[0].run_dir / checkpoint.CHECKPOINT)["agent"]["model"]
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)

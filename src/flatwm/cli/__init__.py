@@ -42,6 +42,13 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--gpus", type=float, default=0.0, help="GPUs per run (Ray)")
     sweep.add_argument("--retries", type=int, default=0, help="further attempts for a failing run")
     sweep.add_argument(
+        "--grace",
+        type=float,
+        default=None,
+        help="on SIGTERM or SIGINT, seconds each running run gets to checkpoint before it is killed "
+        "(default 25: under SLURM's KillWait, 30 s; keep it under your scheduler's)",
+    )
+    sweep.add_argument(
         "--progress-every", type=float, default=60.0, help="seconds between live progress tables (0: none)"
     )
     diagnose = sub.add_parser(

@@ -12,7 +12,7 @@ from flatwm.config import ConfigError
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from flatwm.experiments import expand, load_spec
-    from flatwm.experiments.local import default_workers, progress_table, run_local, state_of, summary
+    from flatwm.experiments.local import STOP_GRACE, default_workers, progress_table, run_local, state_of, summary
     from flatwm.experiments.spec import check_tasks
 
     spec = load_spec(Path(args.spec))
@@ -27,6 +27,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                 why = f"starts from the matching run under {r.continues}"
             print(f"  {r.id}  {state:10s}  {r.label()}{'  (' + why + ')' if why else ''}")
         return 0
+    grace = STOP_GRACE if args.grace is None else args.grace
+    if not (grace >= 0 and math.isfinite(grace)):
+        raise ConfigError(f"--grace {args.grace}: expected seconds >= 0")
     workers = args.workers or default_workers(args.threads)
     print(f"sweep {spec['name']!r}: {len(runs)} runs, {workers} workers x {args.threads} threads, engine {args.engine}")
 
@@ -46,7 +49,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
         outcomes = run_ray(runs, args.threads, args.gpus, args.retries, args.address, report, live, args.progress_every)
     else:
-        outcomes = run_local(runs, workers, args.threads, args.retries, report, live, args.progress_every)
+        outcomes = run_local(runs, workers, args.threads, args.retries, report, live, args.progress_every, grace)
     line, code = summary(outcomes)
     print(line)
     return code

@@ -11,8 +11,9 @@ stopped: a complete run is skipped, a run with a checkpoint is resumed, a failed
 again (its traceback kept in ``failure.txt``), and a failure never stops the other runs. A run
 whose lock another process holds is left alone, and a checkpoint that cannot be read is
 reported and kept, never deleted. A worker that dies (killed, out of memory) fails only its own
-run; SIGINT or SIGTERM stops the sweep: queued runs are not started, running ones are
-terminated (their last checkpoint stays), and ``status.json`` is written. Workers die with the
+run; SIGINT or SIGTERM stops the sweep: queued runs are not started, running ones are sent
+SIGTERM and checkpoint where they are, as a preempted run does (killed after a grace, their last
+checkpoint then staying), and ``status.json`` is written. Workers die with the
 supervisor, however it ends.
 """
 
@@ -49,8 +50,9 @@ from flatwm.train.preempt import Preempted
 
 STATUS_FILE = "status.json"
 # what torch.load raises on an empty, torn or foreign file
-# seconds a stopped worker gets to exit after SIGTERM before it is killed
-STOP_GRACE = 10.0
+# seconds a stopped worker gets to checkpoint and exit after SIGTERM before it is killed: under
+# SLURM's default KillWait (30 s), which is what a scheduler's SIGTERM leaves the sweep
+STOP_GRACE = 25.0
 # a run in one of these states is not started: its outcome says why
 BLOCKED = {"locked": "locked", "unreadable": "attention"}
 
@@ -181,11 +183,13 @@ def run_local(
     report: Callable[[Outcome, int, int], None] | None = None,
     progress: Callable[[set[str]], None] | None = None,
     every: float = 60.0,
+    grace: float = STOP_GRACE,
 ) -> list[Outcome]:
     """Run everything not complete yet, at most ``workers`` at once, each in a worker process of
     its own; ``report(outcome, done, total)`` after each run, and ``progress(finished_ids)``
-    every ``every`` seconds in which no run finished. On SIGINT or SIGTERM the runs not finished
-    get a ``stopped`` outcome."""
+    every ``every`` seconds in which no run finished. On SIGINT or SIGTERM each running run is sent
+    SIGTERM (it checkpoints at its next safe point, as a preempted run does) and killed if still
+    there after ``grace`` seconds; the runs not finished get a ``stopped`` outcome."""
     runs = list(runs)
     todo, outcomes = split_done(runs, report)
     total = len(runs)
@@ -227,7 +231,7 @@ def run_local(
                 last = time.monotonic()
         if stopped:
             name = signal.Signals(stopped[0]).name
-            _stop(list(live.values()))
+            _stop(list(live.values()), grace)
             for conn, (process, run) in live.items():
                 outcome = _receive(conn, process)  # one may have finished as it was stopped
                 outcomes.append(outcome or Outcome(run, "stopped", error=f"stopped by {name} while running"))
@@ -319,9 +323,9 @@ def record_death(run: Run, error: str) -> Outcome:
     return Outcome(run, "failed", error=error)
 
 
-def _stop(live: list[tuple[Any, Run]]) -> None:
-    """SIGTERM each worker's process group, then SIGKILL those still there after STOP_GRACE."""
-    for sig, grace in ((signal.SIGTERM, STOP_GRACE), (signal.SIGKILL, 0.0)):
+def _stop(live: list[tuple[Any, Run]], grace: float) -> None:
+    """SIGTERM each worker's process group, then SIGKILL those still there after ``grace`` seconds."""
+    for sig, wait in ((signal.SIGTERM, grace), (signal.SIGKILL, 0.0)):
         for process, _ in live:
             if process.is_alive():
                 try:
@@ -329,7 +333,7 @@ def _stop(live: list[tuple[Any, Run]]) -> None:
                 except ProcessLookupError:  # not yet in its own group (or just gone)
                     with suppress(ProcessLookupError):
                         os.kill(process.pid, sig)
-        deadline = time.monotonic() + grace
+        deadline = time.monotonic() + wait
         for process, _ in live:
             process.join(max(0.0, deadline - time.monotonic()))
 

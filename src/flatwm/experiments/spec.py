@@ -133,13 +133,15 @@ def _dir_name(what: str, value: str) -> str:
 
 
 def check_tasks(runs: list[Run]) -> list[str]:
-    """Refuse a task whose suite or name is unknown, naming the valid ones; returns a note for
-    each suite whose packages are not installed here (its names cannot be checked)."""
-    from flatwm.envs.registry import check_task
+    """Refuse a task whose suite or name is unknown, naming the valid ones, after importing the
+    run's ``env_import`` modules as its worker will (they may register the task); returns a note for
+    each suite whose packages, or module, cannot be imported here (its names cannot be checked)."""
+    from flatwm.envs.registry import check_task, import_modules
 
     notes: dict[str, str] = {}
-    for task in sorted({r.task for r in runs}):
+    for task, imports in sorted({(r.task, str(r.overrides.get("env_import", ""))) for r in runs}):
         try:
+            import_modules(imports)
             check_task(task)
         except ImportError as err:
             notes.setdefault(task.partition("/")[0], f"tasks not checked: {err}")
