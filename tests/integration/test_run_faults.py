@@ -246,3 +246,29 @@ def test_a_full_disk_during_a_collection_names_the_dataset(tmp_path: Path, capsy
         err = capsys.readouterr().err.strip().splitlines()[-1]
         assert "[Errno 28] cannot write " in err and "No space left on device" in err, err
         assert "cartpole-swingup" in err and not list(disk.rglob("*.tmp"))
+
+
+def test_a_full_disk_under_a_report_or_a_video_is_one_line_and_leaves_no_partial_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    import errno
+
+    import numpy as np
+
+    runs = Path(__file__).parents[2] / "docs" / "results" / "offline-mechanism" / "runs" / "offline-walker-3000"
+    with small_disk(tmp_path / "disk", "16k") as disk:
+        assert cli.main(["report", "--offline", str(runs), "--out", str(disk / "report")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("flatwm report: error: [Errno 28] cannot write "), err
+        assert "No space left on device; the files written before it are kept" in err[0]
+        assert not list(disk.rglob("*.tmp"))
+
+        pytest.importorskip("cv2")
+        from flatwm.train.video import write_mp4
+
+        frames = [np.random.default_rng(i).integers(0, 255, (120, 160, 3), dtype=np.uint8) for i in range(30)]
+        with pytest.raises(OSError) as caught:
+            write_mp4(frames, disk / "videos" / "step_0.mp4", 30.0)
+        assert caught.value.errno == errno.ENOSPC
+        assert f"cannot write video {disk / 'videos' / 'step_0.mp4'}: No space left on device" in str(caught.value)
+        assert not list((disk / "videos").iterdir())

@@ -139,7 +139,7 @@ def _dispatch(argv: Sequence[str] | None) -> int:
         handler = {"sweep": cmd_sweep, "diagnose": cmd_diagnose, "report": cmd_report}[args.command]
         try:
             return handler(args)
-        except (ConfigError, ValueError, KeyError, FileNotFoundError, ImportError) as err:
+        except (ConfigError, ValueError, KeyError, OSError, ImportError) as err:  # OSError: a full disk, ...
             print(f"flatwm {args.command}: error: {err}", file=sys.stderr)
             return 2
     if args.help:

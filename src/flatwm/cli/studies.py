@@ -118,6 +118,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    from flatwm.report import files
     from flatwm.report.atari import atari_section
     from flatwm.report.html import to_html
     from flatwm.report.load import load_runs
@@ -149,7 +150,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         if not (math.isfinite(sam_cost) and sam_cost >= 1):
             raise ConfigError(f"--sam-cost {sam_cost!r}: expected a number >= 1 (a SAM update's cost in plain updates)")
         text = report([Path(p) for p in args.runs], out, skip, sam_cost)
-        (out / "index.html").write_text(to_html(text, "flatwm offline study"))
+        files.write_text(out / "index.html", to_html(text, "flatwm offline study"))
         print(text)
         print(f"wrote {out / 'report.md'}, its CSVs (summary, comparisons, pooled) and {out / 'index.html'}")
         return 0
@@ -194,8 +195,8 @@ def cmd_report(args: argparse.Namespace) -> int:
         text += f"\n![learning curves]({figure.name})\n"
     except ImportError:
         text += "\n(no figures: matplotlib is not installed; pip install 'flatwm[report]')\n"
-    (out / "report.md").write_text(text)
-    (out / "index.html").write_text(to_html(text))
+    files.write_text(out / "report.md", text)
+    files.write_text(out / "index.html", to_html(text))
     print(text)
     print(f"wrote {out / 'report.md'} and {out / 'index.html'}")
     return 0

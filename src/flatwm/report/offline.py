@@ -16,7 +16,6 @@ where it was lowest and how far above that lowest value it ended.
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 from collections import defaultdict
@@ -27,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from flatwm.report import offline_figures, offline_fit
+from flatwm.report import files, offline_figures, offline_fit
 from flatwm.report.offline_figures import Group
 from flatwm.report.stats import benjamini_hochberg, holm, paired_t_test, sem
 from flatwm.train.logging import read_rows
@@ -348,14 +347,6 @@ def convergence_markdown(runs: list[OfflineRun]) -> str:
     return "\n".join(lines)
 
 
-def write_summary_csv(rows: list[dict[str, Any]], path: Path) -> None:
-    columns = list(dict.fromkeys(k for r in rows for k in r))
-    with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, columns, restval="")
-        writer.writeheader()
-        writer.writerows(rows)
-
-
 def report(paths: list[Path], out: Path, skip: Callable[[Path, str], None], sam_cost: float = SAM_COST) -> str:
     """Write ``report.md``, ``summary.csv``, ``comparisons.csv``, ``pooled.csv`` and the figures to ``out``;
     returns the markdown. ``sam_cost``: one SAM update's cost in plain updates (for equal compute)."""
@@ -366,7 +357,7 @@ def report(paths: list[Path], out: Path, skip: Callable[[Path, str], None], sam_
         raise ValueError(f"no offline run (a directory with {FINAL}) at or below {', '.join(map(str, paths))}")
     out.mkdir(parents=True, exist_ok=True)
     rows = summary_rows(runs)
-    write_summary_csv(rows, out / "summary.csv")
+    files.write_csv(out / "summary.csv", rows)
     head = [f"{len(runs)} runs from {', '.join(map(str, paths))}.", DEFINITIONS, multiplicity_line(rows)]
     head += [note] if (note := power_note(rows)) else []
     text = "# flatwm offline study\n\n" + "".join(f"{h}\n\n" for h in head) + markdown(rows, runs)
@@ -378,11 +369,11 @@ def report(paths: list[Path], out: Path, skip: Callable[[Path, str], None], sam_
     )
     text += "\n" + fit_text
     for name, table in fit_rows.items():
-        write_summary_csv(table, out / f"{name}.csv")
+        files.write_csv(out / f"{name}.csv", table)
     try:
         for p in offline_figures.figures(runs, out):
             text += f"\n![{p.stem}]({p.name})\n"
     except ImportError:
         text += "\n(no figures: matplotlib is not installed; pip install 'flatwm[report]')\n"
-    (out / "report.md").write_text(text)
+    files.write_text(out / "report.md", text)
     return text

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from flatwm.report import files
 from flatwm.report.stats import sem
 
 # (task, dataset, SAM target, updates): the runs one table or panel compares
@@ -36,7 +37,7 @@ def figures(runs: list[Any], out: Path) -> list[Path]:
 
     def save(fig: Any, name: str) -> None:
         fig.tight_layout()
-        fig.savefig(out / name, dpi=120)
+        files.save_figure(fig, out / name)
         plt.close(fig)
         paths.append(out / name)
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flatwm.report import files
 from flatwm.report.load import RunRecord
 from flatwm.report.stats import sem
 
@@ -36,7 +37,7 @@ def learning_curves(records: list[RunRecord], path: Path) -> Path:
         ax.set_ylabel("evaluation return")
         ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    files.save_figure(fig, path)
     plt.close(fig)
     return path
 
@@ -71,7 +72,7 @@ def return_vs_radius(rows: list[dict], path: Path) -> Path:
         ax.set_ylabel(f"return at step {mine[0]['step']}")
         ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    files.save_figure(fig, path)
     plt.close(fig)
     return path
 
@@ -108,6 +109,6 @@ def value_error_figure(records: list[RunRecord], path: Path) -> Path:
     for ax in (scatter, curve):
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    files.save_figure(fig, path)
     plt.close(fig)
     return path

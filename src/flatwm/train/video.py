@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import errno
+import os
 from pathlib import Path
 from typing import Any
 
@@ -41,5 +43,16 @@ def write_mp4(frames: list[np.ndarray], path: Path, fps: float) -> Path:
             writer.write(cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2BGR))
     finally:
         writer.release()
+    # OpenCV reports no write error (a full disk leaves a file without its index): read the count back
+    reader = cv2.VideoCapture(str(tmp))
+    written = int(reader.get(cv2.CAP_PROP_FRAME_COUNT)) if reader.isOpened() else 0
+    reader.release()
+    if written != len(frames):
+        code = errno.ENOSPC if os.statvfs(path.parent).f_bavail == 0 else errno.EIO  # before the space is freed
+        tmp.unlink(missing_ok=True)
+        raise OSError(
+            code,
+            f"cannot write video {path}: {os.strerror(code)} ({written} of {len(frames)} frames); no partial video is left",
+        )
     tmp.replace(path)  # a video is either whole or absent
     return path
