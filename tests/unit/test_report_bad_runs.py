@@ -72,16 +72,14 @@ def test_a_report_refuses_a_method_no_run_has_and_an_out_that_is_a_file(
     assert out.read_text() == "mine\n"
 
 
-def test_a_sam_cost_below_one_or_without_offline_is_refused_in_one_line(
-    tmp_path: Path, capsys: pytest.CaptureFixture
-) -> None:
+def test_a_sam_cost_below_one_is_refused_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     runs(tmp_path / "runs")
     out = tmp_path / "report"
     assert main(["report", str(tmp_path / "runs"), "--out", str(out), "--offline", "--sam-cost", "0.5"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--sam-cost 0.5: expected a number >= 1" in err
-    assert main(["report", str(tmp_path / "runs"), "--out", str(out), "--sam-cost", "1.2"]) == 2
-    assert "--sam-cost 1.2 applies to --offline reports only" in capsys.readouterr().err
+    assert main(["report", str(tmp_path / "runs"), "--out", str(out), "--sam-cost", "0.9"]) == 2
+    assert "--sam-cost 0.9: expected a number >= 1" in capsys.readouterr().err
     assert not out.exists()
 
 

@@ -111,8 +111,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--sam-cost",
         type=float,
         default=None,
-        help="with --offline: one SAM update's cost in plain updates, for the equal-compute comparison "
-        "(default: the offline shapes' measured ratio, flatwm.report.offline.SAM_COST)",
+        help="one SAM step's cost in plain ones, for the equal-compute comparisons: with --offline an update "
+        "(default: the offline shapes' measured ratio, flatwm.report.offline.SAM_COST), else an online step, act "
+        "and update (default: the runs' own wall time per step, medians over runs)",
     )
     for name, (_, text) in COMMANDS.items():
         p = sub.add_parser(name, help=text, description=text, add_help=False)

@@ -122,6 +122,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     from flatwm.report.atari import atari_section
     from flatwm.report.html import to_html
     from flatwm.report.load import load_runs
+    from flatwm.report.online import section as online_section
     from flatwm.report.plots import learning_curves
     from flatwm.report.sections import (
         attachment_section,
@@ -130,7 +131,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         radius_section,
         value_error_section,
     )
-    from flatwm.report.tables import comparisons, markdown, returns_table
+    from flatwm.report.tables import comparisons, markdown, paper_dmc_gains, returns_table
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():
@@ -141,8 +142,8 @@ def cmd_report(args: argparse.Namespace) -> int:
         print(f"flatwm report: warning: skipped {run_dir}: {problem}", file=sys.stderr)
         skipped.append(problem)
 
-    if args.sam_cost is not None and not args.offline:
-        raise ConfigError(f"--sam-cost {args.sam_cost:g} applies to --offline reports only")
+    if args.sam_cost is not None and not (math.isfinite(args.sam_cost) and args.sam_cost >= 1):
+        raise ConfigError(f"--sam-cost {args.sam_cost!r}: expected a number >= 1 (a SAM step's cost in plain steps)")
     if args.offline:
         from flatwm.report.offline import SAM_COST, report
 
@@ -182,6 +183,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     text += "\n\n" + markdown(cells, comp, treated, control)
     text += "\n" + atari_section(cells, treated, control)
     for section in (
+        online_section(records, out, paper_dmc_gains(), args.sam_cost),
         radius_section(records, out),
         attachment_section(records),
         value_error_section(records, out, treated, control),

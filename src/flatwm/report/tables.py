@@ -40,6 +40,14 @@ def paper_returns() -> dict[tuple[str, str], tuple[float, float]]:
     return out
 
 
+def paper_dmc_gains() -> list[float]:
+    """The paper's relative gains of TD-MPC2 + SAM over TD-MPC2 on its DMC tasks (its Table 10)."""
+    paper = paper_returns()
+    tasks = sorted({t for t, m in paper if m == "tdmpc2_sam" and (t, "tdmpc2") in paper})
+    dmc = [t for t in tasks if t.split("-")[0] in ("dog", "humanoid")]
+    return [paper[(t, "tdmpc2_sam")][0] / paper[(t, "tdmpc2")][0] - 1 for t in dmc]
+
+
 def _short(task: str) -> str:
     name = task.partition("/")[2] or task
     return name.removeprefix("h1hand-").removesuffix("-v0")
@@ -62,9 +70,14 @@ def returns_table(records: list[RunRecord], step: int | None = None) -> list[Cel
             at = max(common)
         else:
             continue
+        # a method run at several radii on a task is one row per radius: radii are never pooled
+        radii: dict[str, set[float]] = defaultdict(set)
+        for r in runs:
+            radii[r.method].add(float(r.sam.get("rho") or 0.0))
         by_method: dict[str, list[RunRecord]] = defaultdict(list)
         for r in runs:
-            by_method[r.method].append(r)
+            several = len(radii[r.method]) > 1
+            by_method[f"{r.method} rho={float(r.sam.get('rho') or 0.0):g}" if several else r.method].append(r)
         for method, group in sorted(by_method.items()):
             group = sorted(group, key=lambda r: r.seed)
             values = [r.evals[at] for r in group]

@@ -1,0 +1,91 @@
+"""The online study's per-arm section on hand-written run directories: arms never pooled, the final
+return, AUC and equal-compute return paired by seed, Fisher over tasks, Holm/BH, the power line."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flatwm.report.load import load_runs
+from flatwm.report.online import auc, rows, section
+from flatwm.report.tables import paper_dmc_gains, returns_table
+
+scipy_stats = pytest.importorskip("scipy.stats")
+
+STEPS = (0, 500, 1000)
+
+
+def run(root: Path, task: str, rho: float, seed: int, curve: tuple[float, ...], sps: float = 10.0) -> None:
+    d = root / f"{task.replace('/', '-')}-{rho}-{seed}"
+    d.mkdir(parents=True)
+    cfg = {"agent": "tdmpc2", "task": task, "seed": seed, "steps": 1000, "sam": {"rho": rho, "target": "dynamics"}}
+    (d / "config.json").write_text(json.dumps(cfg))
+    (d / "eval.csv").write_text("step,episode_reward\n" + "".join(f"{s},{v}\n" for s, v in zip(STEPS, curve)))
+    (d / "value_error.csv").write_text("step,episode,v_hat,v_mc,abs_error\n0,0,1,1,0\n")
+    (d / "train.csv").write_text(f"step,steps_per_second\n1000,{sps}\n")
+
+
+@pytest.fixture
+def records(tmp_path: Path) -> list:
+    # radius 0 ends at 100 + 10 s; 1e-2 ends 20 higher on every seed but one, at 0.8x the speed; 2.5e-5 ties
+    for seed in (1, 2, 3):
+        for task, shift in (("dmc/walker-walk", 0.0), ("dmc/cheetah-run", 5.0)):
+            base = 100.0 + 10 * seed + shift
+            run(tmp_path, task, 0.0, seed, (1.0, base / 2, base))
+            run(tmp_path, task, 2.5e-5, seed, (1.0, base / 2, base))
+            up = 20.0 if seed != 3 else 5.0
+            run(tmp_path, task, 1e-2, seed, (1.0, base / 2 + up, base + up), sps=8.0)
+    return load_runs([tmp_path])
+
+
+def test_each_arm_is_paired_with_radius_0_on_final_auc_and_equal_compute(records: list) -> None:
+    table = rows(records)
+    arms = {r["arm"] for r in table}
+    assert arms == {"tdmpc2_sam[dynamics] rho=2.5e-05", "tdmpc2_sam[dynamics] rho=0.01"}  # never pooled
+    final = next(r for r in table if r["task"] == "dmc/walker-walk" and r["rho"] == 1e-2 and r["metric"] == "final")
+    treated, control = [130.0, 140.0, 135.0], [110.0, 120.0, 130.0]
+    res = scipy_stats.ttest_rel(treated, control, alternative="greater")
+    assert final["p_one"] == pytest.approx(res.pvalue, rel=1e-6)
+    assert final["p_two"] == pytest.approx(scipy_stats.ttest_rel(treated, control).pvalue, rel=1e-6)
+    assert final["rel"] == pytest.approx(np.mean(np.subtract(treated, control)) / np.mean(control))
+    d = np.subtract(treated, control)
+    mde = (scipy_stats.t.ppf(0.95, 2) + scipy_stats.t.ppf(0.8, 2)) * d.std(ddof=1) / math.sqrt(3)
+    assert final["mde"] == pytest.approx(mde, rel=1e-6)
+    a = next(r for r in table if r["task"] == "dmc/walker-walk" and r["rho"] == 1e-2 and r["metric"] == "auc")
+    assert a["control"] == pytest.approx(
+        np.mean([auc(r, list(STEPS)) for r in records if r.task == "dmc/walker-walk" and not r.sam["rho"]])
+    )
+    # the trapezoids: (1 + b/2)/2 * 500 + (b/2 + b)/2 * 500 over 1000 steps
+    b = 110.0
+    assert auc(
+        next(r for r in records if r.task == "dmc/walker-walk" and not r.sam["rho"] and r.seed == 1), list(STEPS)
+    ) == pytest.approx(((1 + b / 2) / 2 + (b / 2 + b) / 2) / 2)
+    # equal compute: the arm runs at 8 steps/s against 10, so costs 1.25x: read at step 800
+    eq = next(
+        r for r in table if r["task"] == "dmc/walker-walk" and r["rho"] == 1e-2 and r["metric"] == "final_equal_compute"
+    )
+    assert eq["cost"] == pytest.approx(1.25)
+    # each seed's arm curve (1, b/2 + up, b + up), read 60% of the way from step 500 to 1000
+    at_800 = [b / 2 + up + 0.6 * (b / 2) for b, up in ((110.0, 20.0), (120.0, 20.0), (130.0, 5.0))]
+    assert eq["treated"] == pytest.approx(np.mean(at_800)) and eq["control"] == pytest.approx(120.0)
+    tied = next(r for r in table if r["rho"] == 2.5e-5 and r["metric"] == "final")
+    assert math.isnan(tied["t"]) and tied["p_two"] == 1.0
+    for r in table:
+        assert r["p_two_holm"] >= r["p_two_bh"] >= r["p_two"] - 1e-12 or r["p_two_holm"] == 1.0
+
+
+def test_the_section_states_its_definitions_counts_fisher_and_power_and_the_returns_table_splits_radii(
+    records: list, tmp_path: Path
+) -> None:
+    text = section(records, None, paper_dmc_gains(), sam_cost=1.1)
+    assert "**Definitions.**" in text and "as given (--sam-cost)" in text
+    assert "Fisher's combination of the one-tailed p over tasks" in text
+    assert "| tdmpc2_sam[dynamics] rho=0.01 | final | 2 |" in text
+    assert "The paper's claimed improvements of the final return" in text and "+2% to +61%" in text
+    cells = returns_table(records)
+    assert {c.method for c in cells} == {"tdmpc2", "tdmpc2_sam rho=2.5e-05", "tdmpc2_sam rho=0.01"}
+    assert section([r for r in records if not r.sam["rho"]], None, []) == ""
