@@ -1,6 +1,6 @@
 """Measures the hands of a compiled h1hand model, the official HumanoidBench's or flatwm's, into a
 JSON of numbers (issue 32): per hand, its total mass, every body's mass, centre of mass and
-principal inertia (in the wrist's frame), every joint's range, axis (in the wrist's frame),
+principal inertia (in the elbow link's frame), every joint's range, axis (in that frame),
 damping, armature and friction loss, every actuator's gain, bias, control and force range, and its
 collision geoms (count, total volume by type) and contact pairs. Only what the simulator compiled
 is read, so the two models are compared quantity by quantity whatever their files look like.
@@ -58,8 +58,10 @@ def measure(m: mujoco.MjModel) -> dict[str, Any]:
         bodies = [b for b in range(m.nbody) if _name(m, mujoco.mjtObj.mjOBJ_BODY, b).startswith(prefix)]
         if not bodies:
             continue
-        root = next(b for b in bodies if m.body_parentid[b] not in bodies)  # the wrist: its parent is not in the hand
-        R0, p0 = d.xmat[root].reshape(3, 3), d.xpos[root]
+        # positions and axes in the elbow link's frame: the hand files' own frames differ (the two
+        # left hands are mirrored through different planes), the arm is the same
+        elbow = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{side}_elbow_link")
+        R0, p0 = d.xmat[elbow].reshape(3, 3), d.xpos[elbow]
 
         def local(v: np.ndarray) -> list[float]:
             return [round(float(x), 6) for x in R0.T @ (v - p0)]
