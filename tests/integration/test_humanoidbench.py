@@ -4,6 +4,7 @@ against hand computations on constructed states; termination; the mirrored left 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -359,3 +360,44 @@ def test_actions_come_in_the_official_layout() -> None:
     assert env.describe()["actuators"][23] == "lh_robot0:A_THJ4"
     h1 = make("humanoidbench/h1-walk", 0)
     assert list(h1.action_order) == list(range(h1.action_dim))  # the H1 alone: the same order as the model's
+
+
+def test_the_hands_take_the_official_hands_values() -> None:
+    """Every body's mass, centre of mass and principal inertia, every joint's range, axis, damping,
+    armature and friction loss, and every servo's gain, bias, control and force range equal the
+    official hands' (measured from the official model, tests/data/humanoidbench/official_hands.json),
+    to the 1e-4 the comparison allows (the official numbers are rounded to 1e-6 and 1e-9). What
+    is left are the collision geoms (docs/humanoidbench.md)."""
+    import json
+    import sys
+    from pathlib import Path
+
+    data = Path(__file__).parents[1] / "data" / "humanoidbench"
+    sys.path.insert(0, str(data))
+    try:
+        import measure_hands
+    finally:
+        sys.path.remove(str(data))
+    official = json.loads((data / "official_hands.json").read_text())
+    ours = measure_hands.measure(make("humanoidbench/h1hand-stand", 0).model)
+    lines = measure_hands.compare(official, ours)
+    assert [line.split(";")[0] for line in lines] == [
+        "left: mass 0.7940 vs 0.7940 kg",
+        "right: mass 0.7940 vs 0.7940 kg",
+    ]
+    for side in ("left", "right"):
+        assert sum(official[side]["collision_geoms"].values()) == 35 and ours[side]["collision_geoms"] != {}
+
+
+def test_a_checkpoint_of_another_action_layout_is_refused_naming_both() -> None:
+    from flatwm.train import checkpoint
+
+    env = make("humanoidbench/h1hand-stand", 0)
+    checkpoint.check_env_layout({"env_layout": env.layout_version}, env, Path("x.pt"))
+    for state in ({}, {"env_layout": 1, "flatwm": "0.2.0"}):  # written before the versions, or with the old layout
+        with pytest.raises(
+            ValueError, match=r"x.pt was written for humanoidbench/h1hand-stand's layout 1 \(flatwm before 0.3"
+        ):
+            checkpoint.check_env_layout(state, env, Path("x.pt"))
+    dmc = make("dmc/cartpole-swingup", 0)
+    checkpoint.check_env_layout({}, dmc, Path("y.pt"))  # an env without layouts: nothing to check

@@ -83,6 +83,7 @@ def cmd_eval(overrides: Sequence[str]) -> int:
         if official:
             load_official(agent.model, state, str(path))
         else:
+            checkpoint.check_env_layout(state, env, path)
             agent.load_state_dict(state["agent"])
         summary, values_rows = evaluate(agent, env, cfg.eval_episodes, agent.discount, video)
     finally:

@@ -230,6 +230,7 @@ def diagnose_run(
     cfg = from_dict(module.Config, {**saved, "device": "cpu", "seed": seed})
     env, agent, _ = setup(cfg)
     try:
+        checkpoint.check_env_layout(state, env, path)
         agent.load_state_dict(state["agent"])
         agent.model.eval()
         result: dict[str, Any] = {

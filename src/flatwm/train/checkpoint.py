@@ -48,6 +48,23 @@ def save(path: Path, state: dict[str, Any], what: str = "checkpoint") -> None:
         raise
 
 
+def check_env_layout(state: dict[str, Any], env: Any, path: Path) -> None:
+    """Refuse a checkpoint written for another version of its environment's action layout (an env
+    with a ``layout_version``: HumanoidBench's), whose actions would drive other actuators. A
+    checkpoint from before the versions were recorded has version 1."""
+    current = getattr(env, "layout_version", None)
+    if current is None:
+        return
+    saved = state.get("env_layout") or 1
+    if saved != current:
+        layouts = getattr(env, "layouts", {})
+        raise ValueError(
+            f"{path} was written for {env.name}'s layout {saved} ({layouts.get(saved, 'unknown')}); this flatwm has "
+            f"layout {current} ({layouts.get(current, '')}): its policy's actions would mean other joint targets. "
+            f"Use the flatwm that wrote it ({state.get('flatwm', 'before 0.3')})"
+        )
+
+
 def kept_name(step: int) -> str:
     """The file name of the copy ``keep_checkpoints`` keeps for ``step``."""
     return f"checkpoint_{step}.pt"

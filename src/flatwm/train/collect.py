@@ -90,6 +90,7 @@ def _agent_from(source: Path, task: str) -> Any:
     cfg = from_dict(module.Config, {**{k: v for k, v in saved.items() if k in keys}, "device": "cpu"})
     env = make(task, 0)
     try:
+        checkpoint.check_env_layout(state, env, path)
         agent = module.make_agent(cfg, env, torch.device("cpu"))
     finally:
         env.close()

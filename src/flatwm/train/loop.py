@@ -282,6 +282,7 @@ def save_loop(trainer: Any, with_buffer: bool = False) -> None:
                 "env": trainer.env.rng_state(),
             },
             "env_snapshot": trainer.env.snapshot() if loop.get("mid_episode") else None,
+            "env_layout": getattr(trainer.env, "layout_version", None),
             "logs": trainer.logger.counts(),
         },
     )
@@ -307,6 +308,7 @@ def restore_loop(trainer: Any, state_cls: type) -> Any:
     """Load ``trainer``'s checkpoint into it; returns the loop state (an instance of ``state_cls``)."""
     state = checkpoint.load(trainer.checkpoint_path)
     checkpoint.refuse_changed_config(state["config"], to_dict(trainer.cfg), type(trainer.cfg).defaults())
+    checkpoint.check_env_layout(state, trainer.env, trainer.checkpoint_path)
     if state["buffer"] is None and not state["loop"]["complete"]:
         raise ValueError(
             f"{trainer.checkpoint_path} holds no replay buffer (save_buffer=false): it cannot be resumed exactly"

@@ -64,14 +64,20 @@ def measure(m: mujoco.MjModel) -> dict[str, Any]:
         R0, p0 = d.xmat[elbow].reshape(3, 3), d.xpos[elbow]
 
         def local(v: np.ndarray) -> list[float]:
-            return [round(float(x), 6) for x in R0.T @ (v - p0)]
+            return [round(float(x), 9) for x in R0.T @ (v - p0)]
 
         body_rows = {}
         for b in bodies:
+            axes = np.zeros(4)
+            mujoco.mju_mat2Quat(axes, (R0.T @ d.ximat[b].reshape(3, 3)).reshape(-1))
             body_rows[_short(_name(m, mujoco.mjtObj.mjOBJ_BODY, b))] = {
-                "mass": round(float(m.body_mass[b]), 6),
+                "mass": round(float(m.body_mass[b]), 9),
                 "com": local(d.xipos[b]),
                 "inertia": sorted(round(float(x), 9) for x in m.body_inertia[b]),
+                # the principal moments in the order of the principal axes, which ``iquat`` turns the
+                # elbow link's frame into (what a model needs to take these values)
+                "principal": [float(x) for x in m.body_inertia[b]],
+                "iquat": [round(float(x), 9) for x in axes],
             }
         joints = {}
         for j in range(m.njnt):
@@ -160,7 +166,9 @@ def compare(a: dict[str, Any], b: dict[str, Any], tol: float = 1e-4) -> list[str
                 lines.append(f"  {kind}: official only {missing}; flatwm only {extra}")
             for n in sorted(set(x[kind]) & set(y[kind])):
                 for q, v in x[kind][n].items():
-                    if q == "tendon":  # what drives it, not a quantity: the names pair them
+                    # what drives it is not a quantity (the names pair them); the principal axes are
+                    # compared through the inertia and the centre of mass, their order being arbitrary
+                    if q in ("tendon", "principal", "iquat"):
                         continue
                     w = y[kind][n].get(q)
                     same = v == w if isinstance(v, str) else w is not None and np.allclose(v, w, atol=tol)

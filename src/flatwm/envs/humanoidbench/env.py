@@ -64,9 +64,20 @@ def official_action_order(names: list[str]) -> list[int]:
     return [names.index(n) for n in order]
 
 
+# what an action vector means and what it drives, by version: a checkpoint records the one it was
+# written with, and one of another version is refused (train.checkpoint.check_env_layout)
+LAYOUTS = {
+    1: "flatwm before 0.3: its own actuator order (right hand first, the thumb last in a hand) and "
+    "gymnasium-robotics' hand values",
+    2: "the official suite's actuator order and the official hands' masses, inertias, joints and servos",
+}
+
+
 class HumanoidBenchEnv:
     episodic = True
     render_fps = 1.0 / (FRAME_SKIP * TIMESTEP)  # one frame per control step
+    layout_version = 2
+    layouts = LAYOUTS
 
     def __init__(self, robot_name: str, task: str, seed: int) -> None:
         if robot_name not in ROBOTS:

@@ -9,9 +9,9 @@ knees 300/6, ankles 40/2, torso 300/6, shoulders and elbows 100/2). Where Humano
 differs from Menagerie's, its values are taken: the hip pitch range [-3.14, 2.53] (Menagerie:
 +-1.57), the ankle link's inertia (0.552 kg; Menagerie: 0.446 kg) and collision geoms that are
 the links' own meshes (Menagerie: capsules and spheres; the feet: a box bounding HumanoidBench's
-foot). With hands, each arm gets HumanoidBench's wrist-yaw joint and servo. The hands keep
-gymnasium-robotics' own position actuators (20 per hand, tendon-coupled finger joints); they
-collide with each other, the body and the scene, with HumanoidBench's contact softness.
+foot). With hands, each arm gets HumanoidBench's wrist-yaw joint and servo. Each hand has 20
+position servos (its names gymnasium-robotics'); the hands collide with each other, the body
+and the scene, with HumanoidBench's contact softness.
 
 gymnasium-robotics ships a right hand only. The left hand is its mirror image through the
 hand's own x-z plane, built here: every position ``(x, y, z) -> (x, -y, z)``, every orientation
@@ -19,17 +19,23 @@ quaternion ``(w, x, y, z) -> (w, -x, y, -z)``, every hinge axis ``(a, b, c) -> (
 joint angles keep their meaning and ranges), mesh scales negated along y; primitive geoms are
 symmetric under that reflection and need nothing more.
 
-What differs from HumanoidBench's ``h1hand``: gymnasium-robotics' Shadow hand instead of
-Menagerie's (masses, inertias, finger geometry and gains; no collisions within a hand), and the
-feet's box instead of HumanoidBench's foot mesh; the dimensions are HumanoidBench's (61
-actuators, a 76-long qpos).
+The hands then take the official (MuJoCo Menagerie) hand's values, measured from the official
+model (``data/official_hand.json``): masses, centres of mass, inertias, joint axes, ranges,
+damping, armature and friction, servo gains and ranges, and its tendon-driven finger coupling.
+What differs from HumanoidBench's ``h1hand``: the hands' collision geoms (gymnasium-robotics'; no
+collisions within a hand) and the feet's box instead of HumanoidBench's foot mesh; the dimensions
+are HumanoidBench's (61 actuators, a 76-long qpos).
 """
 
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
+import re
+from importlib import resources
 from pathlib import Path
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -218,6 +224,85 @@ def _attach_hand(h1: mujoco.MjSpec, side: str) -> None:
     h1.add_exclude(bodyname1=f"{side[0]}h_robot0:wrist", bodyname2=f"{side}_elbow_link")  # as HumanoidBench
 
 
+COUPLED = ("FF", "MF", "RF", "LF")  # fingers whose middle and distal joints one actuator drives
+
+
+def official_hand() -> dict[str, Any]:
+    """The official hands' values (``data/official_hand.json``, measured from the official model)."""
+    text = resources.files("flatwm.envs.humanoidbench").joinpath("data", "official_hand.json").read_text()
+    return json.loads(text)["hands"]
+
+
+def _openai(name: str) -> str:
+    """The gymnasium-robotics name of a Menagerie-numbered joint (WRJ2 -> WRJ1, FFJ4 -> FFJ3)."""
+    match = re.match(r"^(WR|FF|MF|RF|LF|TH)J(\d)$", name)
+    if not match:
+        raise KeyError(f"not a hand joint name: {name!r}")
+    return f"{match[1]}J{int(match[2]) - 1}"
+
+
+def _quat(R: np.ndarray) -> list[float]:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, R.reshape(-1))
+    return q.tolist()
+
+
+def _as_official_hands(spec: mujoco.MjSpec) -> None:
+    """Give both hands the official HumanoidBench hand's values: every body's mass, centre of mass and
+    principal inertia, every joint's axis sense, range, damping, armature and friction loss, every
+    actuator's gain, bias, control and force range, and its coupled fingers: one actuator on a
+    tendon summing a finger's middle and distal joints, free between them (gymnasium-robotics
+    couples them rigidly, and limits joints through tendons the official hand does not have). The
+    values are in the elbow link's frame; the hand's own frames are read off the model compiled
+    with gymnasium-robotics' values."""
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    for side, hand in official_hand().items():
+        prefix = f"{side[0]}h_robot0:"
+        elbow = model.body(f"{side}_elbow_link")
+        R0, p0 = data.xmat[elbow.id].reshape(3, 3), data.xpos[elbow.id]
+        for name, row in hand["bodies"].items():
+            b = model.body(prefix + name).id
+            Rb, pb = R0.T @ data.xmat[b].reshape(3, 3), R0.T @ (data.xpos[b] - p0)
+            axes = np.zeros(9)
+            mujoco.mju_quat2Mat(axes, np.asarray(row["iquat"], float))
+            body = spec.body(prefix + name)
+            body.mass = row["mass"]
+            body.ipos = (Rb.T @ (np.asarray(row["com"]) - pb)).tolist()
+            body.iquat = _quat(Rb.T @ axes.reshape(3, 3))
+            body.inertia = list(row["principal"])
+            body.explicitinertial = True
+        for tendon in [t for t in spec.tendons if t.name.startswith(prefix)]:
+            spec.delete(tendon)  # gymnasium-robotics' joint limits and couplings by tendon
+        for name, row in hand["joints"].items():
+            j = model.joint(prefix + _openai(name))
+            joint = spec.joint(prefix + _openai(name))
+            # the official axis, in the joint's body's frame: the same line (to a fraction of a degree)
+            # where the two hands agree, the other sense on the knuckles and the thumb, so that an
+            # angle, and so an action, means the same joint position in both
+            Rj = R0.T @ data.xmat[int(model.jnt_bodyid[j.id])].reshape(3, 3)
+            joint.axis = (Rj.T @ np.asarray(row["axis"], float)).tolist()
+            joint.range = list(row["range"])
+            joint.limited = mujoco.mjtLimited.mjLIMITED_TRUE
+            joint.damping = [row["damping"], 0.0, 0.0]  # MuJoCo 4: linear damping first
+            joint.armature, joint.frictionloss = row["armature"], row["frictionloss"]
+        for finger in COUPLED:
+            tendon = spec.add_tendon(name=f"{prefix}{finger}J0")
+            for k in (1, 0):  # gymnasium-robotics' middle and distal joints, Menagerie's J2 and J1
+                tendon.wrap_joint(f"{prefix}{finger}J{k}", 1.0)
+        for name, row in hand["actuators"].items():
+            joint = name.removeprefix("A_")
+            coupled = row["tendon"]
+            act = spec.actuator(prefix + ("A_" + joint[:2] + "J1" if coupled else "A_" + _openai(joint)))
+            if coupled:
+                act.trntype, act.target = mujoco.mjtTrn.mjTRN_TENDON, f"{prefix}{joint[:2]}J0"
+            act.gainprm[0] = row["gain"]
+            act.biasprm[:3] = row["bias"]
+            act.ctrlrange, act.forcerange = list(row["ctrlrange"]), list(row["forcerange"])
+            act.ctrllimited = act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+
+
 def build(hands: bool = True) -> mujoco.MjSpec:
     """H1 (with servos, head and foot sites as HumanoidBench places them, the pelvis sub-tree
     velocity sensor; Menagerie already has the ``imu`` site), with both hands on wrist-yaw
@@ -246,4 +331,5 @@ def build(hands: bool = True) -> mujoco.MjSpec:
     if hands:
         for side in ("right", "left"):
             _attach_hand(spec, side)
+        _as_official_hands(spec)
     return spec
