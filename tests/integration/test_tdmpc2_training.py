@@ -145,7 +145,7 @@ def test_same_seed_same_run(tmp_path: Path, short_run: Path) -> None:
 
 
 def test_killed_run_resumes_to_the_same_result(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, short_run: Path
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, short_run: Path, capsys: pytest.CaptureFixture
 ) -> None:
     # checkpoints at steps 100 and 150 (the end); the burst of 50 updates comes at step 50, so
     # the run is cut with a trained agent and optimiser to restore, not only the replay
@@ -175,9 +175,13 @@ def test_killed_run_resumes_to_the_same_result(
     # keep_checkpoints may change on resume: a copy already kept stays, one not yet reached is kept later;
     # and keeping copies changes nothing the run computes (the results below equal the whole run's)
     kept = (cut / "checkpoint_60.pt").read_bytes()
-    train(short(cut, resume=True, keep_checkpoints=[60, 120]))
+    capsys.readouterr()
+    train(short(cut, resume=True, keep_checkpoints=[60, 80, 120]))
     assert (cut / "checkpoint_60.pt").read_bytes() == kept
     assert checkpoint.load(cut / "checkpoint_120.pt")["loop"]["step"] == 150
+    # 80 was behind the resumed run (step 100): a copy now would hold a later step, so none is kept
+    assert not (cut / "checkpoint_80.pt").exists()
+    assert "keep_checkpoints [80]: the run had passed them when it resumed (step 100)" in capsys.readouterr().err
     assert rows(cut / "eval.csv") == rows(whole / "eval.csv")
     assert rows(cut / "value_error.csv") == rows(whole / "value_error.csv")
     assert rows(cut / "train.csv") == rows(whole / "train.csv")

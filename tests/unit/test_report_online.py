@@ -12,7 +12,7 @@ import pytest
 
 from flatwm.report.load import load_runs
 from flatwm.report.online import auc, rows, section
-from flatwm.report.tables import paper_dmc_gains, returns_table
+from flatwm.report.tables import comparisons, markdown, paper_dmc_gains, returns_table
 
 scipy_stats = pytest.importorskip("scipy.stats")
 
@@ -88,4 +88,10 @@ def test_the_section_states_its_definitions_counts_fisher_and_power_and_the_retu
     assert "The paper's claimed improvements of the final return" in text and "+2% to +61%" in text
     cells = returns_table(records)
     assert {c.method for c in cells} == {"tdmpc2", "tdmpc2_sam rho=2.5e-05", "tdmpc2_sam rho=0.01"}
+    # the returns table's comparison says it leaves the split tasks out, and takes one radius by name
+    assert "tdmpc2_sam ran at several radii on dmc/cheetah-run, dmc/walker-walk" in markdown(
+        cells, comparisons(cells, "tdmpc2_sam", "tdmpc2"), "tdmpc2_sam", "tdmpc2"
+    )
+    one = comparisons(cells, "tdmpc2_sam rho=0.01", "tdmpc2")
+    assert one["tasks"] == ["dmc/cheetah-run", "dmc/walker-walk"] and one["fisher"] is not None
     assert section([r for r in records if not r.sam["rho"]], None, []) == ""

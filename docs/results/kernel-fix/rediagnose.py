@@ -77,11 +77,14 @@ import json, sys, tempfile
 from pathlib import Path
 from flatwm.config import from_dict
 from flatwm.train import checkpoint
+from flatwm.config import flat_keys
 from flatwm.train.offline import ONLINE_ONLY, OfflineConfig, OfflineTrainer
 run = Path(sys.argv[1])
 state = checkpoint.load(run / checkpoint.CHECKPOINT)
-# the online loop's keys at their defaults (b635f1a refuses a saved config's resolved buffer_size)
-saved = {k: v for k, v in state["config"].items() if k not in NEWER_KEYS + ONLINE_ONLY}
+# only the keys this version knows (later ones change how a run computes, not what), and the online
+# loop's keys at their defaults (b635f1a refuses a saved config's resolved buffer_size)
+known = {k.split(".")[0] for k in flat_keys(OfflineConfig)}
+saved = {k: v for k, v in state["config"].items() if k in known and k not in ONLINE_ONLY}
 cfg = from_dict(OfflineConfig, saved)
 with tempfile.TemporaryDirectory() as tmp:
     trainer = OfflineTrainer(cfg, Path(tmp))
@@ -98,7 +101,7 @@ def offline_runs_under(root: Path) -> list[Path]:
 
 def remeasure_offline(run: Path, old_src: Path) -> str:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    code = f"NEWER_KEYS = {NEWER_KEYS!r}\n" + OFFLINE_CURVATURE
+    code = OFFLINE_CURVATURE
     for name, src in (("curvature.json", None), ("curvature_biased.json", old_src)):
         if (run / name).exists():
             continue
@@ -132,12 +135,16 @@ def offline_rows(root: Path) -> list[dict[str, Any]]:
                     "logged": float(logged[key]) if key in logged and logged[key] != "" else float("nan"),
                 }
             )
+            row = out[-1]
+            # the fixed code measuring the same weights again gives what the run logged (Lanczos's
+            # stopping tolerance is 1e-4 of the eigenvalue; threads reorder float sums)
+            row["matches_logged"] = abs(row["exact"] - row["logged"]) <= 1e-4 * abs(row["logged"])
     return out
 
 
 # run config keys that came into flatwm after the earlier version, which would refuse them: each
 # only changes how a run computes, not what (cpu_kernels: the eager blocks or the fused ones)
-NEWER_KEYS = ("cpu_kernels", "preempt_signal")
+NEWER_KEYS = ("cpu_kernels", "preempt_signal", "keep_checkpoints")
 
 
 def _without_newer_keys(run: Path, copy: Path) -> None:
@@ -200,10 +207,13 @@ def main() -> None:
                 print(f"measured {done}", flush=True)
         table = offline_rows(args.runs)
         with args.summary.open("w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=["run", "quantity", "exact", "biased", "bias_rel", "logged"])
+            writer = csv.DictWriter(
+                f, fieldnames=["run", "quantity", "exact", "biased", "bias_rel", "logged", "matches_logged"]
+            )
             writer.writeheader()
             writer.writerows(table)
-        print(f"wrote {args.summary} ({len(table)} rows)")
+        off = [r for r in table if not r["matches_logged"]]
+        print(f"wrote {args.summary} ({len(table)} rows; {len(off)} differ from the runs' own logged values)")
         return
     runs = runs_under(args.runs)
     if not runs:

@@ -183,6 +183,14 @@ CLAIMS: list[Callable[[], str]] = [
         f"{pct(rel(W, 'planner', 3000, 1e-2, HC))} at 1e-2 ({p_two(W, 'planner', 3000, 1e-2, HC):.2g}; "
         f"{pct(rel(W, 'planner', 1500, 1e-2, HC))})"
     ),
+    # the comparisons beyond equal updates (their own family), from the reports' comparisons.csv
+    lambda: comparison_counts(1500),
+    lambda: comparison_counts(3000),
+    lambda: f"planned -35% (BH {comparison(D, 'planner', 1500, 0.1, 'fit', 'p_two_bh'):.2g})",
+    lambda: (
+        f"(p = {comparison(D, 'planner', 1500, 0.1, 'early', 'p_two'):.2g}, BH "
+        f"{comparison(D, 'planner', 1500, 0.1, 'early', 'p_two_bh'):.2g})"
+    ),
     # the radius-0 curves: where dog-run random's held-out loss was lowest
     lambda: (
         "held-out consistency loss is lowest at update "
@@ -191,10 +199,68 @@ CLAIMS: list[Callable[[], str]] = [
 ]
 
 
+# the comparisons beyond equal updates are read from the reports' comparisons.csv (flatwm report
+# --offline computes them; tests/unit/test_report_offline_fit.py checks how), and only tabled here
+COMPARED = re.compile(r"<!-- numbers: comparisons -->\n(.*?)<!-- /numbers -->\n", re.S)
+REPORTS = {1500: HERE / "report" / "comparisons.csv", 3000: HERE / "report-walker-3000" / "comparisons.csv"}
+COMPARED_ROWS = [
+    (t, d, u, rho)
+    for t, d, u, rho in [(t, d, 1500, 0.1) for t in (D, H, W) for d in ("random", "planner")]
+    + [(W, d, 3000, rho) for rho in (0.1, 0.01) for d in ("random", "planner")]
+]
+NAMES = {"random": "random", "planner": "planned"}
+
+
+def comparison_rows() -> list[dict[str, str]]:
+    import csv
+
+    return [
+        {**r, "updates": str(u)} for u, path in REPORTS.items() for r in csv.DictReader(path.open()) if r.get("p_two")
+    ]
+
+
+def comparisons_table() -> str:
+    rows = comparison_rows()
+    lines = [
+        "| cell | rho | equal updates | equal fit | equal compute | r0 stopped early | both early |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for task, dataset, updates, rho in COMPARED_ROWS:
+        cells = []
+        for comparison in ("updates", "fit", "compute", "early", "both_early"):
+            r = next(
+                x
+                for x in rows
+                if x["task"] == f"dmc/{task}" and x["dataset"] == dataset and x["updates"] == str(updates)
+                and float(x["rho"]) == rho and x["comparison"] == comparison and x["quantity"] == HC
+            )  # fmt: skip
+            mark = ("\\*" if float(r["p_two_bh"]) < 0.05 else "") + ("H" if float(r["p_two_holm"]) < 0.05 else "")
+            cells.append(f"{pct(float(r['rel']))} ({float(r['p_two']):.2g}{mark})")
+        name = f"{task.split('-')[0]} {NAMES[dataset]} {updates:,}"
+        lines.append(f"| {name} | {rho:g} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def comparison_counts(updates: int) -> str:
+    rows = [r for r in comparison_rows() if r["updates"] == str(updates)]
+    raw, bh, holm = (sum(float(r[k]) < 0.05 for r in rows) for k in ("p_two", "p_two_bh", "p_two_holm"))
+    return f"{len(rows)} at {updates:,} updates: {raw} raw p < 0.05, {bh} BH, {holm} Holm"
+
+
+def comparison(task: str, dataset: str, updates: int, rho: float, comp: str, key: str) -> float:
+    return next(
+        float(x[key])
+        for x in comparison_rows()
+        if x["task"] == f"dmc/{task}" and x["dataset"] == dataset and x["updates"] == str(updates)
+        and float(x["rho"]) == rho and x["comparison"] == comp and x["quantity"] == HC
+    )  # fmt: skip
+
+
 def generated(text: str) -> str:
-    return BLOCK.sub(
+    text = BLOCK.sub(
         lambda m: f"<!-- numbers: {m[1]} {m[2]} {m[3]} -->\n{table(m[1], m[2], int(m[3]))}<!-- /numbers -->\n", text
     )
+    return COMPARED.sub(lambda m: f"<!-- numbers: comparisons -->\n{comparisons_table()}<!-- /numbers -->\n", text)
 
 
 def main() -> int:
@@ -216,6 +282,11 @@ def main() -> int:
         for task, dataset, updates, body in blocks
         if body != table(task, dataset, int(updates))
     ] if not args.write else []  # fmt: skip
+    compared = COMPARED.findall(text)
+    if compared and not args.write and compared[0] != comparisons_table():
+        problems.append(
+            f"the comparisons table differs from the reports:\n{compared[0]}--- from them:\n{comparisons_table()}"
+        )
     flat = " ".join(text.split())
     for claim in CLAIMS:
         quote = claim()

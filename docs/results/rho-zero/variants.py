@@ -75,12 +75,13 @@ def patched_update(variant: str):  # noqa: ANN201
         m.train()
         dyn = dict(m.component("dynamics").named_parameters())
         if variant == "redraw":
-            terms, _ = self._model_losses(batch, None)
+            terms, first = self._model_losses(batch, None)
             scales = self._scales(terms)
             flat = self._params(("dynamics",))
             e = term_perturbation(scales["consistency"] * terms["consistency"], flat, cfg.sam.rho)
-            again, cache = self._model_losses(batch, perturbed(flat, e))  # fresh draws: nothing replayed
+            again, _ = self._model_losses(batch, perturbed(flat, e))  # fresh draws: nothing replayed
             total = weighted_sum(again, scales)
+            cache = first  # the policy learns on the latents at w, as in every other update
             sam_stats: dict[str, float] = {}
         else:
             total, terms, cache, sam_stats = self.world_model_objective(batch)

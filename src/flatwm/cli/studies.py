@@ -147,9 +147,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     if args.offline:
         from flatwm.report.offline import SAM_COST, report
 
-        sam_cost = SAM_COST if args.sam_cost is None else args.sam_cost
-        if not (math.isfinite(sam_cost) and sam_cost >= 1):
-            raise ConfigError(f"--sam-cost {sam_cost!r}: expected a number >= 1 (a SAM update's cost in plain updates)")
+        sam_cost = SAM_COST if args.sam_cost is None else args.sam_cost  # checked above
         text = report([Path(p) for p in args.runs], out, skip, sam_cost)
         files.write_text(out / "index.html", to_html(text, "flatwm offline study"))
         print(text)
@@ -159,7 +157,10 @@ def cmd_report(args: argparse.Namespace) -> int:
     records = load_runs([Path(p) for p in args.runs], skip)
     if not records:
         raise ConfigError(f"none of the {len(skipped)} run directories could be read: {skipped[0]}")
-    methods = sorted({r.method for r in records})
+    cells = returns_table(records, args.step)
+    methods = sorted(
+        {r.method for r in records} | {c.method for c in cells}
+    )  # with a radius where a method has several
     for flag, given in (("--treated", args.treated), ("--control", args.control)):
         if given and given not in methods:
             raise ConfigError(f"{flag} {given!r} matches no run; the runs' methods are {methods}")
@@ -167,7 +168,6 @@ def cmd_report(args: argparse.Namespace) -> int:
     default = agents[0] if len(agents) == 1 else "tdmpc2"
     treated = args.treated or f"{default}_sam"
     control = args.control or default
-    cells = returns_table(records, args.step)
     comp = comparisons(cells, treated, control)
     out.mkdir(parents=True, exist_ok=True)
     unfinished = [r for r in records if not r.finished]

@@ -97,7 +97,10 @@ def load_run(run_dir: Path) -> RunRecord:
     """One run directory; raises :class:`RunError` naming the file it cannot read."""
     cfg = parse_file(run_dir / "config.json", _config)
     evals = parse_file(run_dir / "eval.csv", lambda p: {int(r["step"]): float(r["episode_reward"]) for r in _rows(p)})
-    values = parse_file(run_dir / "value_error.csv", lambda p: [{k: float(v) for k, v in r.items()} for r in _rows(p)])
+    # a column added by a later flatwm is empty in the rows a run logged before it was resumed with it
+    values = parse_file(
+        run_dir / "value_error.csv", lambda p: [{k: float(v) for k, v in r.items() if v != ""} for r in _rows(p)]
+    )
     last_step, speed = parse_file(run_dir / "train.csv", _last_train_row)
     return RunRecord(
         run_dir,

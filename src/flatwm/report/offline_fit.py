@@ -317,7 +317,7 @@ def markdown(
     for r in detectable_rows(runs, quantities):
         g = r["group"]
         lines.append(
-            f"| {g[0]} `{g[1]}` {g[3]} | {labels.get(r['quantity'], r['quantity'])} | "
+            f"| {g[0]} `{g[1]}` SAM on {g[2]}, {g[3]} updates | {labels.get(r['quantity'], r['quantity'])} | "
             f"{100 * r['median']:.1f}% ({100 * r['min']:.1f} to {100 * r['max']:.1f}) |"
         )
     return "\n".join(lines) + "\n", {"comparisons": rows, "pooled": pooled}

@@ -132,6 +132,14 @@ def markdown(cells: list[Cell], comparison: dict[str, Any] | None, treated: str,
         lines.append(
             f"| {c.task} | {c.method} | {c.step} | {len(c.seeds)} | {shown} | {f'{ref[0]:.0f} ± {ref[1]:.0f}' if ref else '—'} |"
         )
+    split = sorted({c.task for c in cells if c.method.startswith(f"{treated} rho=")})
+    if split:
+        lines += [
+            "",
+            f"{treated} ran at several radii on {', '.join(split)}: each radius is a row of its own, so the "
+            f"comparison below leaves these tasks out; 'Each SAM arm against radius 0' compares every radius, "
+            f'or name one: --treated "{treated} rho=<radius>".',
+        ]
     if comparison and comparison["tasks"]:
         g = comparison["gains"]
         undefined = [t for t in comparison["tasks"] if math.isnan(g[f"gain/{t}"])]

@@ -288,18 +288,31 @@ def save_loop(trainer: Any, with_buffer: bool = False) -> None:
     )
 
 
-def keep_due_checkpoints(trainer: Any) -> None:
+def keep_due_checkpoints(trainer: Any, saved: bool = False) -> None:
     """Keep a copy of the checkpoint for every ``keep_checkpoints`` step reached and not yet kept
-    (a resumed run keeps those it had), checkpointing first so that the copy is of now."""
+    (a resumed run keeps those it had), checkpointing first unless ``saved`` (the checkpoint was
+    just written at this step). A step the run had already passed when it started (one added on
+    resume) is not kept, since its copy would hold a later step; a warning says so, once."""
     step, run_dir = trainer.state.step, trainer.checkpoint_path.parent
-    due = [
+    start = getattr(trainer, "_start_step", 0)
+    missing = [
         k
         for k in sorted(set(trainer.cfg.keep_checkpoints))
         if k <= step and not (run_dir / checkpoint.kept_name(k)).exists()
     ]
+    passed = [k for k in missing if k < start]
+    if passed and not getattr(trainer, "_warned_passed", False):
+        trainer._warned_passed = True
+        print(
+            f"flatwm: warning: keep_checkpoints {passed}: the run had passed them when it resumed (step {start}), "
+            "so no copy of them is kept",
+            file=sys.stderr,
+        )
+    due = [k for k in missing if k >= start]
     if not due:
         return
-    trainer.save()
+    if not saved:
+        trainer.save()
     for k in due:
         checkpoint.copy(trainer.checkpoint_path, run_dir / checkpoint.kept_name(k))
 
@@ -427,6 +440,7 @@ class Trainer:
         if s.complete:
             return s
         bar = self._step_bar(min(s.step, cfg.steps))
+        self._start_step = s.step  # keep_checkpoints keeps no step this run had passed before it started
         obs: Tensor | None = s.entries[-1]["obs"] if s.mid_episode else None
         done = not s.mid_episode
         s.mid_episode = False
@@ -437,12 +451,13 @@ class Trainer:
             while s.step <= cfg.steps:
                 if guard.requested and (done or snapshots):
                     self._preempt(guard.requested, mid_episode=not done)
-                if done and cfg.checkpoint_freq > 0 and 0 < s.next_checkpoint <= s.step:
+                periodic = done and cfg.checkpoint_freq > 0 and 0 < s.next_checkpoint <= s.step
+                if periodic:
                     while s.next_checkpoint <= s.step:
                         s.next_checkpoint += cfg.checkpoint_freq
                     self.save()
                 if done:
-                    keep_due_checkpoints(self)
+                    keep_due_checkpoints(self, saved=periodic)
                 if s.step % cfg.eval_freq == 0 and (s.step > 0 or cfg.eval_first):
                     s.eval_next = True
                 if done:

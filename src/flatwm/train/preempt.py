@@ -11,7 +11,9 @@ Then it records ``preempted.json`` in the run directory and exits with :data:`PR
 
 A second signal of the same kind, while the first is being handled, falls back to the signal's
 default action (for SIGTERM, an immediate exit), so that a double kill still kills; one of
-another kind waits for the same checkpoint.
+another kind waits for the same checkpoint. A repeat within :data:`REPEAT_WINDOW` seconds of the
+first is taken as the same request: a scheduler that signals every process of a job (SLURM) and a
+sweep that passes the signal on to its runs deliver it twice within a second or two.
 """
 
 from __future__ import annotations
@@ -39,6 +41,10 @@ class Preempted(Exception):
         self.signal_name, self.step, self.checkpoint = signal_name, step, checkpoint
 
 
+# seconds after a first signal in which the same signal again is the same request, not a second kill
+REPEAT_WINDOW = 5.0
+
+
 class PreemptionGuard:
     """While entered, the given signals set :attr:`requested` (the signal's name) instead of
     ending the process. Installed only in the main thread, where Python delivers signals."""
@@ -46,16 +52,20 @@ class PreemptionGuard:
     def __init__(self, signals: list[signal.Signals]) -> None:
         self.signals, self.requested = signals, ""
         self._previous: dict[signal.Signals, Any] = {}
+        self._first = 0.0
 
     def _handle(self, signum: int, frame: FrameType | None) -> None:
         sig = signal.Signals(signum)
-        if self.requested == sig.name:  # the same signal again: its default action, now
+        if self.requested == sig.name and time.monotonic() - self._first < REPEAT_WINDOW:
+            return  # the scheduler's and the sweep's copies of one request
+        if self.requested == sig.name:  # the same signal again, later: its default action, now
             signal.signal(sig, signal.SIG_DFL)
             signal.raise_signal(sig)
             return
         # a first signal, or another kind after it (SLURM: USR1 ahead, then TERM at the limit):
         # the checkpoint under way is what both ask for
-        self.requested = self.requested or sig.name
+        if not self.requested:
+            self.requested, self._first = sig.name, time.monotonic()
 
     def __enter__(self) -> PreemptionGuard:
         if threading.current_thread() is threading.main_thread():

@@ -106,6 +106,7 @@ class StreamTrainer:
         from tqdm import tqdm
 
         bar = tqdm(total=cfg.steps, initial=s.step, disable=not cfg.progress, unit="step", dynamic_ncols=True)
+        self._start_step = s.step  # keep_checkpoints keeps no step this run had passed before it started
         no_action = torch.zeros(env.action_dim)
         guard = preempt.PreemptionGuard(parse_signals(cfg.preempt_signal))
         guard.__enter__()
@@ -115,11 +116,12 @@ class StreamTrainer:
                     self.save(with_buffer=True)
                     preempt.record(self.run_dir, guard.requested, s.step, mid_episode=not s.done)
                     raise preempt.Preempted(guard.requested, s.step, self.checkpoint_path)
-                if cfg.checkpoint_freq > 0 and 0 < s.next_checkpoint <= s.step:
+                periodic = cfg.checkpoint_freq > 0 and 0 < s.next_checkpoint <= s.step
+                if periodic:
                     while s.next_checkpoint <= s.step:
                         s.next_checkpoint += cfg.checkpoint_freq
                     self.save()
-                keep_due_checkpoints(self)
+                keep_due_checkpoints(self, saved=periodic)
                 if s.done:
                     if s.eval_next or s.step >= cfg.steps:
                         evaluate_and_log(self, bar)
