@@ -117,3 +117,16 @@ def test_a_log_torn_by_a_kill_is_read_up_to_its_last_whole_row(tmp_path: Path) -
         warnings.simplefilter("error")  # whole again: no warning
         assert [r["episode_reward"] for r in read_rows(run / "eval.csv")] == ["1.0", "101.0", "150.0"]
     assert read_rows(tmp_path / "missing.csv") == []
+
+
+def test_a_run_resumed_across_a_new_log_column_is_read_with_the_cells_it_has(tmp_path: Path) -> None:
+    run = fake_run(tmp_path, "resumed", 1, 0.0)
+    # rows logged before the column came in are empty there (CSVLog rewrites the header, not the past)
+    (run / "value_error.csv").write_text(
+        "step,episode,v_hat,v_mc,abs_error,centred_mae_states\n0,0,1,2,1,\n5,0,1,3,2,0.5\n"
+    )
+    (record,) = load_runs([run])
+    assert record.value_errors == [
+        {"step": 0.0, "episode": 0.0, "v_hat": 1.0, "v_mc": 2.0, "abs_error": 1.0},
+        {"step": 5.0, "episode": 0.0, "v_hat": 1.0, "v_mc": 3.0, "abs_error": 2.0, "centred_mae_states": 0.5},
+    ]
