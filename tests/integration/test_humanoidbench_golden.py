@@ -27,7 +27,7 @@ DATA = Path(__file__).parents[1] / "data" / "humanoidbench"
 PROPS = {"stand_board": "board_body", "rolling_pivot": "pivot", "chair": "chair"}  # official body -> flatwm's
 ROBOTS = ("h1", "h1hand")
 # rollouts: returns within RETURN_TOL (relative), termination within STEP_TOL steps (docs/humanoidbench.md)
-RETURN_TOL, STEP_TOL = 0.08, 6
+RETURN_TOL, STEP_TOL = 0.05, 4
 
 
 @cache

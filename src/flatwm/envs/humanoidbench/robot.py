@@ -8,8 +8,8 @@ becomes a servo with HumanoidBench's gains, force limits and control ranges (hip
 knees 300/6, ankles 40/2, torso 300/6, shoulders and elbows 100/2). Where HumanoidBench's H1
 differs from Menagerie's, its values are taken: the hip pitch range [-3.14, 2.53] (Menagerie:
 +-1.57), the ankle link's inertia (0.552 kg; Menagerie: 0.446 kg) and collision geoms that are
-the links' own meshes (Menagerie: capsules and spheres; the feet: a box bounding HumanoidBench's
-foot). With hands, each arm gets HumanoidBench's wrist-yaw joint and servo. Each hand has 20
+the links' own meshes (Menagerie: capsules and spheres; the feet: the official foot's convex
+hull). With hands, each arm gets HumanoidBench's wrist-yaw joint and servo. Each hand has 20
 position servos (its names gymnasium-robotics'); the hands collide with each other, the body
 and the scene, with HumanoidBench's contact softness.
 
@@ -23,8 +23,7 @@ The hands then take the official (MuJoCo Menagerie) hand's values, measured from
 model (``data/official_hand.json``): masses, centres of mass, inertias, joint axes, ranges,
 damping, armature and friction, servo gains and ranges, and its tendon-driven finger coupling.
 What differs from HumanoidBench's ``h1hand``: the hands' collision geoms (gymnasium-robotics'; no
-collisions within a hand) and the feet's box instead of HumanoidBench's foot mesh; the dimensions
-are HumanoidBench's (61 actuators, a 76-long qpos).
+collisions within a hand); the dimensions are HumanoidBench's (61 actuators, a 76-long qpos).
 """
 
 from __future__ import annotations
@@ -64,10 +63,6 @@ ANKLE = (
     (0.489385, 0.510394, 0.510394, 0.489385),
     (0.00362, 0.00355701, 0.000149987),
 )
-# HumanoidBench's foot (its newer ankle mesh, which Menagerie does not have) measured: a sole 0.3 m
-# long and 0.03 m wide, 0.07 m below the ankle joint: flatwm's foot collides through the box
-# that bounds it (Menagerie's foot is 0.08 m wide and 0.23 m long)
-FOOT = ((-0.1, -0.015, -0.07), (0.2, 0.015, 0.011))
 # HumanoidBench's contact softness on its hands' collision geoms (solref, solimp)
 HAND_CONTACT = ((0.005, 1.0), (0.5, 0.99, 0.0001))
 # contype and conaffinity of each hand's collision geoms: each hand collides with the body, the
@@ -141,10 +136,9 @@ def _as_humanoidbench(spec: mujoco.MjSpec) -> None:
             if geom.contype or geom.conaffinity:
                 spec.delete(geom)
         if body.name.endswith("ankle_link"):
-            lo, hi = np.array(FOOT[0]), np.array(FOOT[1])
-            geom = body.add_geom(
-                type=mujoco.mjtGeom.mjGEOM_BOX, pos=list((lo + hi) / 2), size=list((hi - lo) / 2), group=3
-            )
+            # the official foot's convex hull, which is what MuJoCo collides the official mesh through
+            hull = spec.add_mesh(name=f"{body.name}_hull", uservert=official_foot_hull().reshape(-1).tolist())
+            geom = body.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=hull.name, group=3)
         else:
             geom = body.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=body.name, group=3)
         geom.mass, geom.density = 0.0, 0.0  # the links' inertias are explicit
@@ -225,6 +219,14 @@ def _attach_hand(h1: mujoco.MjSpec, side: str) -> None:
 
 
 COUPLED = ("FF", "MF", "RF", "LF")  # fingers whose middle and distal joints one actuator drives
+
+
+def official_foot_hull() -> np.ndarray:
+    """The official foot's convex hull in the ankle link's frame (``data/official_foot.json``: the
+    official ankle mesh, which Menagerie's H1 does not have, is a sole 0.3 m long and 0.03 m wide,
+    0.07 m below the ankle joint; Menagerie's foot is 0.08 m wide and 0.23 m long)."""
+    text = resources.files("flatwm.envs.humanoidbench").joinpath("data", "official_foot.json").read_text()
+    return np.asarray(json.loads(text)["hull"], dtype=float)
 
 
 def official_hand() -> dict[str, Any]:
