@@ -312,7 +312,9 @@ def test_the_robot_takes_humanoidbench_values() -> None:
     left, right, torso = solid("lh_"), solid("rh_"), solid("torso_link")
     assert left and right and torso
     assert all(collide(a, b) for a in left for b in right + torso)
-    assert not any(collide(a, b) for a in left for b in left)
+    # a hand collides with itself, as the official one does (test_the_hands_take_the_official_hands_values
+    # checks every pair the official allows, thumb excluded where it excludes it)
+    assert all(collide(a, b) for a in left for b in left)
 
 
 def test_scenes_take_humanoidbench_values() -> None:
@@ -364,10 +366,10 @@ def test_actions_come_in_the_official_layout() -> None:
 
 def test_the_hands_take_the_official_hands_values() -> None:
     """Every body's mass, centre of mass and principal inertia, every joint's range, axis, damping,
-    armature and friction loss, and every servo's gain, bias, control and force range equal the
+    armature and friction loss, every servo's gain, bias, control and force range, and every
+    collision geom's place, size and contact values (a mesh: its convex hull's extent) equal the
     official hands' (measured from the official model, tests/data/humanoidbench/official_hands.json),
-    to the 1e-4 the comparison allows (the official numbers are rounded to 1e-6 and 1e-9). What
-    is left are the collision geoms (docs/humanoidbench.md)."""
+    to the 1e-4 the comparison allows (the official numbers are rounded to 1e-6 and 1e-9)."""
     import json
     import sys
     from pathlib import Path
@@ -385,8 +387,10 @@ def test_the_hands_take_the_official_hands_values() -> None:
         "left: mass 0.7940 vs 0.7940 kg",
         "right: mass 0.7940 vs 0.7940 kg",
     ]
-    for side in ("left", "right"):
-        assert sum(official[side]["collision_geoms"].values()) == 35 and ours[side]["collision_geoms"] != {}
+    for side in ("left", "right"):  # its collision geoms: each in place, with the official's contact values
+        kinds = {"cylinder": 6, "box": 11, "capsule": 10, "mesh": 5, "sphere": 3}
+        assert ours[side]["collision_geoms"] == official[side]["collision_geoms"] == kinds
+        assert ours[side]["excludes"] == official[side]["excludes"] == [["thmiddle", "thproximal"]]
 
 
 def test_a_checkpoint_of_another_action_layout_is_refused_naming_both() -> None:

@@ -23,6 +23,8 @@ import mujoco
 import numpy as np
 
 SIDES = {"left": "lh_", "right": "rh_"}
+# with --hulls, each collision mesh's whole convex hull (what flatwm's data/official_hand.json holds)
+FULL_HULLS = "--hulls" in sys.argv
 
 
 def _name(m: mujoco.MjModel, kind: mujoco.mjtObj, i: int) -> str:
@@ -34,6 +36,12 @@ def _short(n: str) -> str:
     for p in ("lh_", "rh_"):
         n = n.removeprefix(p)
     return n.removeprefix("robot0:")
+
+
+def _quat(R: np.ndarray) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, R.reshape(-1))
+    return q
 
 
 def official_model() -> mujoco.MjModel:
@@ -108,15 +116,54 @@ def measure(m: mujoco.MjModel) -> dict[str, Any]:
             g for g in range(m.ngeom) if m.geom_bodyid[g] in bodies and (m.geom_contype[g] or m.geom_conaffinity[g])
         ]
         kinds: dict[str, int] = {}
+        collision = []
         for g in geoms:
             k = mujoco.mjtGeom(m.geom_type[g]).name.removeprefix("mjGEOM_").lower()
             kinds[k] = kinds.get(k, 0) + 1
+            row = {
+                "body": _short(_name(m, mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[g])),
+                "type": k,
+                "size": [round(float(x), 9) for x in m.geom_size[g]],
+                "pos": local(d.geom_xpos[g]),
+                "quat": [round(float(x), 9) for x in _quat(R0.T @ d.geom_xmat[g].reshape(3, 3))],
+                "contype": int(m.geom_contype[g]),
+                "conaffinity": int(m.geom_conaffinity[g]),
+                "condim": int(m.geom_condim[g]),
+                "friction": [float(x) for x in m.geom_friction[g]],
+                "solref": [float(x) for x in m.geom_solref[g]],
+                "solimp": [float(x) for x in m.geom_solimp[g]],
+                "margin": float(m.geom_margin[g]),
+                "gap": float(m.geom_gap[g]),
+            }
+            if k == "mesh":  # the convex hull MuJoCo collides it through, in the geom's own frame
+                from scipy.spatial import ConvexHull
+
+                mesh = m.geom_dataid[g]
+                verts = m.mesh_vert[m.mesh_vertadr[mesh] : m.mesh_vertadr[mesh] + m.mesh_vertnum[mesh]]
+                hull = verts[ConvexHull(verts).vertices]
+                row["hull_points"] = len(hull)
+                # its extent in the elbow link's frame: a mesh's own frame is where the compiler put it
+                R = R0.T @ d.geom_xmat[g].reshape(3, 3)
+                placed = hull @ R.T + np.asarray(local(d.geom_xpos[g]))
+                row["hull_bounds"] = [
+                    [round(float(x), 6) for x in placed.min(0)],
+                    [round(float(x), 6) for x in placed.max(0)],
+                ]
+                if FULL_HULLS:
+                    row["hull"] = [[round(float(x), 7) for x in v] for v in hull]
+            collision.append(row)
         out[side] = {
             "mass": round(float(sum(m.body_mass[b] for b in bodies)), 6),
             "bodies": body_rows,
             "joints": joints,
             "actuators": actuators,
             "collision_geoms": kinds,
+            "collision": collision,
+            "excludes": sorted(
+                sorted(_short(_name(m, mujoco.mjtObj.mjOBJ_BODY, b)) for b in (int(sig >> 16), int(sig & 0xFFFF)))
+                for sig in m.exclude_signature
+                if int(sig >> 16) in bodies and int(sig & 0xFFFF) in bodies
+            ),
         }
     return out
 
@@ -174,17 +221,41 @@ def compare(a: dict[str, Any], b: dict[str, Any], tol: float = 1e-4) -> list[str
                     same = v == w if isinstance(v, str) else w is not None and np.allclose(v, w, atol=tol)
                     if not same:
                         lines.append(f"  {kind} {n} {q}: {v} vs {w}")
+
+        # the collision geoms, paired by body and kind in order of position; a mesh by its hull
+        def key(r: dict[str, Any]) -> tuple:
+            return (r["body"], r["type"], tuple(np.round(r["pos"], 4)))
+
+        for g, h in zip(sorted(x["collision"], key=key), sorted(y["collision"], key=key)):
+            quantities = ["contype", "conaffinity", "condim", "friction", "solref", "solimp", "margin", "gap"]
+            # a mesh's frame is where the compiler centres it (the whole mesh's centre, or its hull's): its
+            # hull's extent says where it is; the hull's point count depends on near-coplanar points
+            quantities += ["hull_bounds"] if g["type"] == "mesh" else ["pos", "size"]
+            if (g["body"], g["type"]) != (h["body"], h["type"]):
+                lines.append(f"  collision: {g['body']} {g['type']} vs {h['body']} {h['type']}")
+                continue
+            for q in quantities:
+                if not np.allclose(g[q], h[q], atol=tol):
+                    lines.append(f"  collision {g['body']} {g['type']} {q}: {g[q]} vs {h[q]}")
+            Rg, Rh = np.zeros(9), np.zeros(9)
+            mujoco.mju_quat2Mat(Rg, np.asarray(g["quat"], float))
+            mujoco.mju_quat2Mat(Rh, np.asarray(h["quat"], float))
+            if g["type"] != "mesh" and not np.allclose(Rg, Rh, atol=tol):
+                lines.append(f"  collision {g['body']} {g['type']} orientation: {g['quat']} vs {h['quat']}")
+        if x["excludes"] != y["excludes"]:
+            lines.append(f"  excludes: {x['excludes']} vs {y['excludes']}")
     return lines
 
 
 def main() -> int:
-    which = sys.argv[1] if len(sys.argv) > 1 else ""
+    argv = [a for a in sys.argv[1:] if a != "--hulls"]
+    which = argv[0] if argv else ""
     if which in ("official", "flatwm"):
         m = official_model() if which == "official" else flatwm_model()
         print(json.dumps(measure(m), indent=1))
         return 0
-    if which == "compare" and len(sys.argv) == 4:
-        a, b = (json.loads(open(p).read()) for p in sys.argv[2:4])
+    if which == "compare" and len(argv) == 3:
+        a, b = (json.loads(open(p).read()) for p in argv[1:3])
         print("\n".join(compare(a, b)))
         return 0
     print(__doc__, file=sys.stderr)

@@ -69,8 +69,8 @@ def official_action_order(names: list[str]) -> list[int]:
 LAYOUTS = {
     1: "flatwm before 0.3: its own actuator order (right hand first, the thumb last in a hand) and "
     "gymnasium-robotics' hand values",
-    2: "the official suite's actuator order, the official hands' masses, inertias, joints and servos, and the "
-    "official feet",
+    2: "the official suite's actuator order, the official hands (masses, inertias, joints, servos, collision "
+    "geoms) and the official feet",
 }
 
 

@@ -9,9 +9,9 @@ knees 300/6, ankles 40/2, torso 300/6, shoulders and elbows 100/2). Where Humano
 differs from Menagerie's, its values are taken: the hip pitch range [-3.14, 2.53] (Menagerie:
 +-1.57), the ankle link's inertia (0.552 kg; Menagerie: 0.446 kg) and collision geoms that are
 the links' own meshes (Menagerie: capsules and spheres; the feet: the official foot's convex
-hull). With hands, each arm gets HumanoidBench's wrist-yaw joint and servo. Each hand has 20
-position servos (its names gymnasium-robotics'); the hands collide with each other, the body
-and the scene, with HumanoidBench's contact softness.
+hull); the torso and the shoulders may touch (Menagerie excludes them). With hands, each arm gets
+HumanoidBench's wrist-yaw joint and servo. Each hand has 20 position servos (its names
+gymnasium-robotics').
 
 gymnasium-robotics ships a right hand only. The left hand is its mirror image through the
 hand's own x-z plane, built here: every position ``(x, y, z) -> (x, -y, z)``, every orientation
@@ -21,9 +21,11 @@ symmetric under that reflection and need nothing more.
 
 The hands then take the official (MuJoCo Menagerie) hand's values, measured from the official
 model (``data/official_hand.json``): masses, centres of mass, inertias, joint axes, ranges,
-damping, armature and friction, servo gains and ranges, and its tendon-driven finger coupling.
-What differs from HumanoidBench's ``h1hand``: the hands' collision geoms (gymnasium-robotics'; no
-collisions within a hand); the dimensions are HumanoidBench's (61 actuators, a 76-long qpos).
+damping, armature and friction, servo gains and ranges, its tendon-driven finger coupling, and
+its collision geoms (the distal phalanges' meshes through their convex hulls) with its contact
+filtering: a hand collides with itself, the other hand, the body and the scene. What differs from
+HumanoidBench's ``h1hand``: the hands' visual meshes (gymnasium-robotics'); the dimensions are
+HumanoidBench's (61 actuators, a 76-long qpos).
 """
 
 from __future__ import annotations
@@ -63,12 +65,6 @@ ANKLE = (
     (0.489385, 0.510394, 0.510394, 0.489385),
     (0.00362, 0.00355701, 0.000149987),
 )
-# HumanoidBench's contact softness on its hands' collision geoms (solref, solimp)
-HAND_CONTACT = ((0.005, 1.0), (0.5, 0.99, 0.0001))
-# contype and conaffinity of each hand's collision geoms: each hand collides with the body, the
-# scene (contype = conaffinity = 1) and the other hand, not with itself (gymnasium-robotics'
-# finger geoms overlap its palm at rest, where HumanoidBench's Menagerie hand collides with itself)
-HAND_BITS = {"left": (2, 5), "right": (4, 3)}
 # HumanoidBench mounts each hand on a body at (0.169, 0, -0.02912) on the elbow link, turned by
 # the quaternion (0, 1, 0, 1) / sqrt(2), whose z axis is the wrist-yaw axis (+z on the left arm,
 # -z on the right). The wrist sits 0.15301 along that body's z and 0.01 along its x, turned a
@@ -129,6 +125,9 @@ def _as_humanoidbench(spec: mujoco.MjSpec) -> None:
     for side in ("left", "right"):
         ankle = spec.body(f"{side}_ankle_link")
         ankle.mass, ankle.ipos, ankle.iquat, ankle.inertia = ANKLE[0], list(ANKLE[1]), list(ANKLE[2]), list(ANKLE[3])
+    for exclude in list(spec.excludes):  # Menagerie's torso-shoulder exclusions: HumanoidBench lets them touch
+        if {exclude.bodyname1, exclude.bodyname2} & {"torso_link"}:
+            spec.delete(exclude)
     for body in spec.bodies:
         if body.name == "world" or body.name.endswith("hip_yaw_link"):
             continue
@@ -183,12 +182,6 @@ def _attach_hand(h1: mujoco.MjSpec, side: str) -> None:
     for texture in list(hand.textures):  # the hand file's green sky would replace the scene's
         if texture.type == mujoco.mjtTexture.mjTEXTURE_SKYBOX:
             hand.delete(texture)
-    solref, solimp = HAND_CONTACT
-    contype, conaffinity = HAND_BITS[side]
-    for geom in hand.geoms:
-        if geom.contype:
-            geom.contype, geom.conaffinity = contype, conaffinity
-            geom.solref, geom.solimp = list(solref), [*solimp, 0.5, 2.0]
     mount = h1.body(f"{side}_elbow_link").add_body(
         name=f"{side}_hand", pos=list(HAND_MOUNT_POS), quat=list(HAND_MOUNT_QUAT)
     )
@@ -230,9 +223,12 @@ def official_foot_hull() -> np.ndarray:
 
 
 def official_hand() -> dict[str, Any]:
-    """The official hands' values (``data/official_hand.json``, measured from the official model)."""
+    """The official hands' values (``data/official_hand.json``, measured from the official model):
+    per side ``bodies``, ``joints``, ``actuators``, ``collision`` (geoms) and ``excludes``, and the
+    convex hulls the collision meshes among them refer to (``hulls``)."""
     text = resources.files("flatwm.envs.humanoidbench").joinpath("data", "official_hand.json").read_text()
-    return json.loads(text)["hands"]
+    data = json.loads(text)
+    return {**data["hands"], "hulls": data["hulls"]}
 
 
 def _openai(name: str) -> str:
@@ -260,7 +256,12 @@ def _as_official_hands(spec: mujoco.MjSpec) -> None:
     model = spec.compile()
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
-    for side, hand in official_hand().items():
+    official = official_hand()
+    hulls = {
+        name: spec.add_mesh(name=f"official_hand_{name}", uservert=np.asarray(points).reshape(-1).tolist())
+        for name, points in official.pop("hulls").items()
+    }
+    for side, hand in official.items():
         prefix = f"{side[0]}h_robot0:"
         elbow = model.body(f"{side}_elbow_link")
         R0, p0 = data.xmat[elbow.id].reshape(3, 3), data.xpos[elbow.id]
@@ -275,6 +276,37 @@ def _as_official_hands(spec: mujoco.MjSpec) -> None:
             body.iquat = _quat(Rb.T @ axes.reshape(3, 3))
             body.inertia = list(row["principal"])
             body.explicitinertial = True
+        frames = {}
+        for name in hand["bodies"]:
+            b = model.body(prefix + name).id
+            frames[name] = (R0.T @ data.xmat[b].reshape(3, 3), R0.T @ (data.xpos[b] - p0))
+        # gymnasium-robotics' collision geoms, and its explicit finger-thumb contact pairs between them,
+        # give way to the official geoms, which collide by their bits as the official ones do
+        for pair in [p for p in spec.pairs if p.geomname1.startswith(prefix) or p.geomname2.startswith(prefix)]:
+            spec.delete(pair)
+        for name in hand["bodies"]:
+            for geom in [g for g in spec.body(prefix + name).geoms if g.contype or g.conaffinity]:
+                spec.delete(geom)
+        for row in hand["collision"]:
+            Rb, pb = frames[row["body"]]
+            R = np.zeros(9)
+            mujoco.mju_quat2Mat(R, np.asarray(row["quat"], float))
+            geom = spec.body(prefix + row["body"]).add_geom(
+                type=getattr(mujoco.mjtGeom, f"mjGEOM_{row['type'].upper()}"),
+                pos=(Rb.T @ (np.asarray(row["pos"]) - pb)).tolist(),
+                quat=_quat(Rb.T @ R.reshape(3, 3)),
+                group=3,
+            )
+            if row["type"] == "mesh":
+                geom.meshname = hulls[row["hull"]].name
+            else:
+                geom.size = list(row["size"])
+            geom.contype, geom.conaffinity, geom.condim = row["contype"], row["conaffinity"], row["condim"]
+            geom.friction, geom.solref, geom.solimp = list(row["friction"]), list(row["solref"]), list(row["solimp"])
+            geom.margin, geom.gap = row["margin"], row["gap"]
+            geom.mass, geom.density = 0.0, 0.0  # the bodies' inertias are explicit
+        for a, b in hand["excludes"]:
+            spec.add_exclude(bodyname1=prefix + a, bodyname2=prefix + b)
         for tendon in [t for t in spec.tendons if t.name.startswith(prefix)]:
             spec.delete(tendon)  # gymnasium-robotics' joint limits and couplings by tendon
         for name, row in hand["joints"].items():
