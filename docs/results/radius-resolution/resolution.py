@@ -20,12 +20,14 @@ observations and uniform actions (seed 0). With ``--checkpoint`` (repeatable), a
 weights of runs (their own observation shapes, the same kind of batch).
 
     python docs/results/radius-resolution/resolution.py [--checkpoint RUN_DIR ...] [--out resolution.csv]
+    python docs/results/radius-resolution/resolution.py --add --checkpoint RUN_DIR   # one more model
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -114,7 +116,10 @@ def initial(task: str, size: int) -> tuple[TDMPC2Agent, dict[str, Tensor]]:
 
 def trained(run_dir: Path) -> tuple[TDMPC2Agent, dict[str, Tensor], str]:
     state = checkpoint.load(run_dir / checkpoint.CHECKPOINT)
-    cfg = from_dict(TDMPC2Config, {**state["config"], "device": "cpu", "batch_size": B, "horizon": H})
+    # an offline run's checkpoint holds the TD-MPC2 config plus its own keys: the agent takes the former
+    keys = {f.name for f in dataclasses.fields(TDMPC2Config)}
+    saved = {k: v for k, v in state["config"].items() if k in keys}
+    cfg = from_dict(TDMPC2Config, {**saved, "device": "cpu", "batch_size": B, "horizon": H})
     model = state["agent"]["model"]
     obs_dim = model["encoder.0.weight"].shape[1]
     act_dim = model["dynamics.0.weight"].shape[1] - cfg.latent_dim  # the dynamics read [z, a]
@@ -129,13 +134,20 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", type=Path, action="append", default=[], help="a run directory (repeatable)")
     parser.add_argument("--out", type=Path, default=HERE / "resolution.csv")
+    parser.add_argument(
+        "--add", action="store_true", help="measure only the --checkpoint runs, added to (or replacing theirs in) --out"
+    )
     args = parser.parse_args()
     rows: list[dict[str, Any]] = []
-    for size in (1, 5):
-        for task in SHAPES:
-            agent, batch = initial(task, size)
-            rows += measure(agent, batch, f"{task} size {size}", "initialisation")
-            print(f"done: {task} size {size}", flush=True)
+    if args.add:
+        names = {f"trained: {r.name}" for r in args.checkpoint}
+        rows = [r for r in csv.DictReader(args.out.open()) if r["weights"] not in names]
+    else:
+        for size in (1, 5):
+            for task in SHAPES:
+                agent, batch = initial(task, size)
+                rows += measure(agent, batch, f"{task} size {size}", "initialisation")
+                print(f"done: {task} size {size}", flush=True)
     for run_dir in args.checkpoint:
         agent, batch, model = trained(run_dir)
         rows += measure(agent, batch, model, f"trained: {run_dir.name}")
