@@ -28,7 +28,7 @@ import numpy as np
 
 from flatwm.report import files, offline_figures, offline_fit
 from flatwm.report.offline_figures import Group
-from flatwm.report.stats import benjamini_hochberg, holm, paired_t_test, sem
+from flatwm.report.stats import adjust_family, paired_t_test, sem, two_tailed
 from flatwm.train.logging import read_rows
 from flatwm.train.offline import FINAL, LOG
 
@@ -147,7 +147,7 @@ def _paired(runs: list[OfflineRun], base: list[OfflineRun], column: str) -> dict
     treated, control = [a for a, _ in pairs], [b for _, b in pairs]
     t, p_lower = paired_t_test(control, treated)  # H1: control > treated, i.e. the radius lowers it
     # t is nan when every pair is equal (no difference: p = 1 both ways), infinite when every pair differs alike
-    p_two = 1.0 if math.isnan(t) else min(1.0, 2 * min(p_lower, 1 - p_lower))
+    p_two = two_tailed(t, p_lower)
     diff = float(np.mean(np.subtract(treated, control)))
     rel = diff / abs(float(np.mean(control))) if np.mean(control) else math.nan
     # |x0_i| so that a negative baseline (a gap can be) keeps the sign meaning the direction of change
@@ -158,10 +158,7 @@ def _paired(runs: list[OfflineRun], base: list[OfflineRun], column: str) -> dict
 def adjust(rows: list[dict[str, Any]]) -> None:
     """Add Holm's and Benjamini-Hochberg's adjustments of the two-tailed p to every row with a test, as one
     family: the report prints them all, so a reader picking among them has picked among every one."""
-    tested = [r for r in rows if "vs0_p_two" in r]
-    raw = [r["vs0_p_two"] for r in tested]
-    for r, h, b in zip(tested, holm(raw), benjamini_hochberg(raw)):
-        r["vs0_p_two_holm"], r["vs0_p_two_bh"] = h, b
+    adjust_family(rows, "vs0_p_two")
 
 
 def multiplicity_line(rows: list[dict[str, Any]]) -> str:

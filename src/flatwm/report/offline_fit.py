@@ -17,8 +17,7 @@ from typing import Any
 import numpy as np
 
 from flatwm.report.stats import (
-    benjamini_hochberg,
-    holm,
+    adjust_family,
     paired_t_test,
     smallest_detectable_difference,
     two_tailed,
@@ -151,11 +150,17 @@ def comparison_rows(runs: list[Any], quantities: list[str], sam_cost: float) -> 
                             **_test(values),
                         }
                     )
-    tested = [r for r in out if "p_two" in r]
-    raw = [r["p_two"] for r in tested]
-    for r, h, b in zip(tested, holm(raw), benjamini_hochberg(raw)):
-        r["p_two_holm"], r["p_two_bh"] = h, b
+    adjust_family(out, "p_two")
     return out
+
+
+def last_pairs(runs: list[Any], base: dict[int, Any], column: str) -> tuple[np.ndarray, float]:
+    """The paired differences of ``column``'s last measurement against radius 0's (``base``, by seed),
+    seeds where either is missing left out, and radius 0's |mean| over those seeds (0 if none)."""
+    pairs = [(r.last.get(column, math.nan), base[r.seed].last.get(column, math.nan)) for r in runs if r.seed in base]
+    pairs = [(a, b) for a, b in pairs if math.isfinite(a) and math.isfinite(b)]
+    mean0 = abs(float(np.mean([b for _, b in pairs]))) if pairs else 0.0
+    return np.array([a - b for a, b in pairs]), mean0
 
 
 def pooled_rows(runs: list[Any], quantities: list[str]) -> list[dict[str, Any]]:
@@ -170,13 +175,8 @@ def pooled_rows(runs: list[Any], quantities: list[str]) -> list[dict[str, Any]]:
             if rho == 0:
                 continue
             for q in quantities:
-                pairs = [(r.last.get(q, math.nan), base[r.seed].last.get(q, math.nan)) for r in rs if r.seed in base]
-                pairs = [(a, b) for a, b in pairs if math.isfinite(a) and math.isfinite(b)]
-                if len(pairs) < 2:
-                    continue
-                d = np.array([a - b for a, b in pairs])
-                mean0 = abs(float(np.mean([b for _, b in pairs])))
-                if mean0:
+                d, mean0 = last_pairs(rs, base, q)
+                if len(d) >= 2 and mean0:
                     cells[(group[2], group[3], rho, q)].append((float(d.mean()) / mean0, int((d < 0).sum()), len(d)))
     out = []
     for (target, updates, rho, q), values in sorted(cells.items()):
@@ -196,10 +196,7 @@ def pooled_rows(runs: list[Any], quantities: list[str]) -> list[dict[str, Any]]:
             t, p_upper = paired_t_test(rel, np.zeros_like(rel))
             row["p_two"] = two_tailed(t, p_upper)
         out.append(row)
-    tested = [r for r in out if "p_two" in r]
-    raw = [r["p_two"] for r in tested]
-    for r, h, b in zip(tested, holm(raw), benjamini_hochberg(raw)):
-        r["p_two_holm"], r["p_two_bh"] = h, b
+    adjust_family(out, "p_two")
     return out
 
 
@@ -212,11 +209,9 @@ def detectable_rows(runs: list[Any], quantities: list[str]) -> list[dict[str, An
         for q in quantities:
             rels = []
             for rho, rs in by_rho.items():
-                pairs = [(r.last.get(q, math.nan), base[r.seed].last.get(q, math.nan)) for r in rs if r.seed in base]
-                pairs = [(a, b) for a, b in pairs if math.isfinite(a) and math.isfinite(b)]
-                mean0 = abs(float(np.mean([b for _, b in pairs]))) if pairs else 0.0
-                if rho > 0 and len(pairs) >= 2 and mean0:
-                    rels.append(smallest_detectable_difference([a - b for a, b in pairs]) / mean0)
+                d, mean0 = last_pairs(rs, base, q)
+                if rho > 0 and len(d) >= 2 and mean0:
+                    rels.append(smallest_detectable_difference(d) / mean0)
             if rels:
                 out.append(
                     {

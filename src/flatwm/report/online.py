@@ -24,9 +24,8 @@ import numpy as np
 
 from flatwm.report.load import RunRecord
 from flatwm.report.stats import (
-    benjamini_hochberg,
+    adjust_family,
     fisher_combined,
-    holm,
     paired_t_test,
     smallest_detectable_difference,
     two_tailed,
@@ -123,9 +122,7 @@ def rows(records: list[RunRecord], sam_cost: float | None = None) -> list[dict[s
                         "mde": smallest_detectable_difference(a - b),
                     }
                 out.append(row)
-    tested = [r for r in out if "p_two" in r]
-    for r, h, bh in zip(tested, holm([r["p_two"] for r in tested]), benjamini_hochberg([r["p_two"] for r in tested])):
-        r["p_two_holm"], r["p_two_bh"] = h, bh
+    adjust_family(out, "p_two")
     return out
 
 

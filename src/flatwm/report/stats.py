@@ -153,6 +153,15 @@ def benjamini_hochberg(p_values: Sequence[float]) -> list[float]:
     return out.tolist()
 
 
+def adjust_family(rows: Sequence[dict], key: str) -> None:
+    """Add ``key + "_holm"`` and ``key + "_bh"``, Holm's and Benjamini-Hochberg's adjustments of the
+    p-values under ``key``, to every row that has one: the rows' tests taken as one family."""
+    tested = [r for r in rows if key in r]
+    raw = [r[key] for r in tested]
+    for r, h, b in zip(tested, holm(raw), benjamini_hochberg(raw)):
+        r[f"{key}_holm"], r[f"{key}_bh"] = h, b
+
+
 def relative_gains(treated: Mapping[str, float], control: Mapping[str, float]) -> dict[str, float]:
     """Per-task mean gain, average of per-task relative gains, and aggregated-return gain. A
     relative gain over a baseline of 0 is undefined (NaN) and left out of the average; both
