@@ -211,9 +211,9 @@ def section(records: list[RunRecord], out: Path | None, paper_gains: list[float]
         ]
     if out is not None:
         try:
-            from flatwm.report.plots import arm_curves
+            from flatwm.report.plots import learning_curves
 
-            path = arm_curves(records, out / "arm_curves.png", arm_of, arm_label)
+            path = learning_curves(records, out / "arm_curves.png", arm_of, arm_label, every_seed=True)
             lines += ["", f"![every seed's learning curve per arm]({path.name})"]
         except ImportError:
             pass

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -13,64 +14,44 @@ from flatwm.report.load import RunRecord
 from flatwm.report.stats import sem
 
 
-def learning_curves(records: list[RunRecord], path: Path) -> Path:
-    """Mean evaluation return per task and method over the steps all its seeds reached, with SEM bands."""
+def learning_curves(
+    records: list[RunRecord],
+    path: Path,
+    group: Callable[[RunRecord], Any] = lambda r: r.method,
+    label: Callable[[Any], str] = str,
+    every_seed: bool = False,
+) -> Path:
+    """Per task, the mean evaluation return of each group of runs (a method; or ``group``, named by
+    ``label``) over the steps all its seeds reached, with SEM bands; with ``every_seed``, each seed's
+    own curve drawn thin in its group's colour beside the mean."""
     plt = _pyplot()
 
     tasks = sorted({r.task for r in records})
     fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.2), squeeze=False)
     for ax, task in zip(axes[0], tasks):
-        groups: dict[str, list[RunRecord]] = defaultdict(list)
-        for r in records:
-            if r.task == task:
-                groups[r.method].append(r)
-        for method, runs in sorted(groups.items()):
-            steps = sorted(set.intersection(*(set(r.evals) for r in runs)))
-            if not steps:
-                continue
-            values = np.array([[r.evals[s] for s in steps] for r in runs])
-            mean = values.mean(0)
-            band = np.array([sem(values[:, i]) for i in range(len(steps))]) if len(runs) > 1 else np.zeros(len(steps))
-            ax.plot(steps, mean, label=f"{method} ({len(runs)} seeds)")
-            ax.fill_between(steps, mean - band, mean + band, alpha=0.25)
-        ax.set_title(task)
-        ax.set_xlabel("environment steps")
-        ax.set_ylabel("evaluation return")
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    files.save_figure(fig, path)
-    plt.close(fig)
-    return path
-
-
-def arm_curves(records: list[RunRecord], path: Path, arm_of: Any, label: Any) -> Path:
-    """Per task, each arm's mean evaluation return ± SEM over the steps all its seeds reached, with
-    every seed's own curve drawn thin in the same colour."""
-    plt = _pyplot()
-    tasks = sorted({r.task for r in records})
-    fig, axes = plt.subplots(1, len(tasks), figsize=(4.6 * len(tasks), 3.4), squeeze=False)
-    for ax, task in zip(axes[0], tasks):
         groups: dict[Any, list[RunRecord]] = defaultdict(list)
         for r in records:
             if r.task == task:
-                groups[arm_of(r)].append(r)
-        for i, (arm, runs) in enumerate(sorted(groups.items())):
+                groups[group(r)].append(r)
+        for i, (key, runs) in enumerate(sorted(groups.items())):
             colour = f"C{i}"
-            for r in runs:
-                steps = sorted(r.evals)
-                ax.plot(steps, [r.evals[s] for s in steps], color=colour, alpha=0.3, linewidth=0.8)
+            if every_seed:
+                for r in runs:
+                    steps = sorted(r.evals)
+                    ax.plot(steps, [r.evals[s] for s in steps], color=colour, alpha=0.3, linewidth=0.8)
             steps = sorted(set.intersection(*(set(r.evals) for r in runs)))
             if not steps:
                 continue
             values = np.array([[r.evals[s] for s in steps] for r in runs])
             mean = values.mean(0)
             band = np.array([sem(values[:, j]) for j in range(len(steps))]) if len(runs) > 1 else np.zeros(len(steps))
-            ax.plot(steps, mean, color=colour, linewidth=2, label=f"{label(arm)} ({len(runs)} seeds)")
-            ax.fill_between(steps, mean - band, mean + band, color=colour, alpha=0.2)
+            width = 2.0 if every_seed else None
+            ax.plot(steps, mean, color=colour, linewidth=width, label=f"{label(key)} ({len(runs)} seeds)")
+            ax.fill_between(steps, mean - band, mean + band, color=colour, alpha=0.25)
         ax.set_title(task)
         ax.set_xlabel("environment steps")
         ax.set_ylabel("evaluation return")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=8)
     fig.tight_layout()
     files.save_figure(fig, path)
     plt.close(fig)
