@@ -239,6 +239,12 @@ def _openai(name: str) -> str:
     return f"{match[1]}J{int(match[2]) - 1}"
 
 
+def _mat(quat: list[float]) -> np.ndarray:
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, np.asarray(quat, float))
+    return R.reshape(3, 3)
+
+
 def _quat(R: np.ndarray) -> list[float]:
     q = np.zeros(4)
     mujoco.mju_mat2Quat(q, R.reshape(-1))
@@ -248,11 +254,11 @@ def _quat(R: np.ndarray) -> list[float]:
 def _as_official_hands(spec: mujoco.MjSpec) -> None:
     """Give both hands the official HumanoidBench hand's values: every body's mass, centre of mass and
     principal inertia, every joint's axis sense, range, damping, armature and friction loss, every
-    actuator's gain, bias, control and force range, and its coupled fingers: one actuator on a
-    tendon summing a finger's middle and distal joints, free between them (gymnasium-robotics
-    couples them rigidly, and limits joints through tendons the official hand does not have). The
-    values are in the elbow link's frame; the hand's own frames are read off the model compiled
-    with gymnasium-robotics' values."""
+    actuator's gain, bias, control and force range, its coupled fingers (one actuator on a tendon
+    summing a finger's middle and distal joints, free between them: gymnasium-robotics couples them
+    rigidly, and limits joints through tendons the official hand does not have), and its collision
+    geoms and exclusions in place of gymnasium-robotics'. The values are in the elbow link's frame;
+    the hand's own frames are read off the model compiled with gymnasium-robotics' values."""
     model = spec.compile()
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
@@ -265,21 +271,18 @@ def _as_official_hands(spec: mujoco.MjSpec) -> None:
         prefix = f"{side[0]}h_robot0:"
         elbow = model.body(f"{side}_elbow_link")
         R0, p0 = data.xmat[elbow.id].reshape(3, 3), data.xpos[elbow.id]
-        for name, row in hand["bodies"].items():
-            b = model.body(prefix + name).id
-            Rb, pb = R0.T @ data.xmat[b].reshape(3, 3), R0.T @ (data.xpos[b] - p0)
-            axes = np.zeros(9)
-            mujoco.mju_quat2Mat(axes, np.asarray(row["iquat"], float))
-            body = spec.body(prefix + name)
-            body.mass = row["mass"]
-            body.ipos = (Rb.T @ (np.asarray(row["com"]) - pb)).tolist()
-            body.iquat = _quat(Rb.T @ axes.reshape(3, 3))
-            body.inertia = list(row["principal"])
-            body.explicitinertial = True
-        frames = {}
+        frames = {}  # each hand body's frame in the elbow link's, at qpos0, where the values are given
         for name in hand["bodies"]:
             b = model.body(prefix + name).id
             frames[name] = (R0.T @ data.xmat[b].reshape(3, 3), R0.T @ (data.xpos[b] - p0))
+        for name, row in hand["bodies"].items():
+            Rb, pb = frames[name]
+            body = spec.body(prefix + name)
+            body.mass = row["mass"]
+            body.ipos = (Rb.T @ (np.asarray(row["com"]) - pb)).tolist()
+            body.iquat = _quat(Rb.T @ _mat(row["iquat"]))
+            body.inertia = list(row["principal"])
+            body.explicitinertial = True
         # gymnasium-robotics' collision geoms, and its explicit finger-thumb contact pairs between them,
         # give way to the official geoms, which collide by their bits as the official ones do
         for pair in [p for p in spec.pairs if p.geomname1.startswith(prefix) or p.geomname2.startswith(prefix)]:
@@ -289,12 +292,10 @@ def _as_official_hands(spec: mujoco.MjSpec) -> None:
                 spec.delete(geom)
         for row in hand["collision"]:
             Rb, pb = frames[row["body"]]
-            R = np.zeros(9)
-            mujoco.mju_quat2Mat(R, np.asarray(row["quat"], float))
             geom = spec.body(prefix + row["body"]).add_geom(
                 type=getattr(mujoco.mjtGeom, f"mjGEOM_{row['type'].upper()}"),
                 pos=(Rb.T @ (np.asarray(row["pos"]) - pb)).tolist(),
-                quat=_quat(Rb.T @ R.reshape(3, 3)),
+                quat=_quat(Rb.T @ _mat(row["quat"])),
                 group=3,
             )
             if row["type"] == "mesh":
@@ -315,7 +316,7 @@ def _as_official_hands(spec: mujoco.MjSpec) -> None:
             # the official axis, in the joint's body's frame: the same line (to a fraction of a degree)
             # where the two hands agree, the other sense on the knuckles and the thumb, so that an
             # angle, and so an action, means the same joint position in both
-            Rj = R0.T @ data.xmat[int(model.jnt_bodyid[j.id])].reshape(3, 3)
+            Rj, _ = frames[model.body(int(model.jnt_bodyid[j.id])).name.removeprefix(prefix)]
             joint.axis = (Rj.T @ np.asarray(row["axis"], float)).tolist()
             joint.range = list(row["range"])
             joint.limited = mujoco.mjtLimited.mjLIMITED_TRUE
