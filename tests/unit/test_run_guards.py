@@ -219,7 +219,7 @@ def test_an_io_error_in_a_checkpoint_write_is_one_line_and_keeps_the_previous_on
     monkeypatch.undo()
     assert checkpoint.load(path)["loop"]["step"] == 1 and sorted(p.name for p in tmp_path.iterdir()) == [path.name]
 
-    monkeypatch.setattr(checkpoint.shutil, "copyfile", lambda src, dst: fails_midway(None, open(dst, "wb")))
+    monkeypatch.setattr(checkpoint.shutil, "copyfileobj", lambda source, f: fails_midway(None, f))
     with pytest.raises(OSError, match=rf"cannot write checkpoint copy {tmp_path / 'checkpoint_9.pt'}: Input/output"):
         checkpoint.copy(path, tmp_path / "checkpoint_9.pt")
     assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]

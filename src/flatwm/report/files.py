@@ -5,26 +5,17 @@ report's earlier files (and an earlier report's) intact, and the error is one li
 from __future__ import annotations
 
 import csv
-import os
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import IO, Any
 
+from flatwm.train import checkpoint
+
 
 def write(path: Path, fill: Callable[[IO[Any]], None], binary: bool = False) -> Path:
-    """Write ``path`` through ``fill(file)``; an OSError (no space, quota, read-only, I/O) names it."""
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        with tmp.open("wb" if binary else "w", **({} if binary else {"newline": ""})) as f:
-            fill(f)
-        os.replace(tmp, path)
-    except BaseException as err:
-        tmp.unlink(missing_ok=True)
-        if isinstance(err, OSError):
-            raise OSError(
-                err.errno, f"cannot write {path}: {err.strerror}; the files written before it are kept"
-            ) from None
-        raise
+    """Write ``path`` through ``fill(file)`` atomically; an OSError (no space, quota, read-only, I/O)
+    names it and says the report's earlier files are kept."""
+    checkpoint.write_atomic(path, fill, "", lambda: "the files written before it are kept", "wb" if binary else "w")
     return path
 
 

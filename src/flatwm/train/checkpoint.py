@@ -6,9 +6,9 @@ import os
 import pickle
 import shutil
 import sys
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import torch
 
@@ -26,26 +26,39 @@ class CheckpointError(ValueError, RuntimeError):
 KEYS = ("config", "agent", "loop")
 
 
-def save(path: Path, state: dict[str, Any], what: str = "checkpoint") -> None:
-    """Write ``state`` to ``path`` atomically (a temporary file, then a rename): however the write
-    fails, the previous file stays and no partial file is left beside it. A disk error (no
-    space, quota, read-only, I/O) is an OSError naming ``what`` and the path, not torch's own
-    message. Checkpoints, datasets and a collection's partial file are all written so."""
+def write_atomic(
+    path: Path, fill: Callable[[IO[Any]], Any], what: str, kept: Callable[[], str], mode: str = "wb"
+) -> None:
+    """Write ``path`` through ``fill(file)`` into a temporary file beside it, synced, then renamed over
+    it: however the write fails, the previous file stays and no partial file is left beside it. A
+    disk error (no space, quota, read-only, I/O) is an OSError naming ``what``, the path and
+    ``kept()`` (what is left), not the writer's own message. Checkpoints, their copies, datasets, a
+    collection's partial file and reports are all written so."""
     tmp = path.with_name(path.name + ".tmp")
-    handling = sys.exc_info()[1]  # an error being handled already is not this save's
+    handling = sys.exc_info()[1]  # an error being handled already is not this write's
     try:
-        with tmp.open("wb") as f:
-            torch.save(state, f)
+        with tmp.open(mode, **({"newline": ""} if "b" not in mode else {})) as f:
+            fill(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException as err:  # an interrupt or a write error: the previous checkpoint stays, no torn file beside it
+    except BaseException as err:  # an interrupt or a write error: the previous file stays, no torn one beside it
         tmp.unlink(missing_ok=True)
         disk = os_error_in(err, stop=handling)
         if disk is not None and not isinstance(err, KeyboardInterrupt):
-            kept = f"the previous {what} is kept" if path.exists() else f"there was no earlier {what}"
-            raise OSError(disk.errno, f"cannot write {what} {path}: {disk.strerror}; {kept}") from None
+            named = f"{what} {path}" if what else str(path)
+            raise OSError(disk.errno, f"cannot write {named}: {disk.strerror}; {kept()}") from None
         raise
+
+
+def save(path: Path, state: dict[str, Any], what: str = "checkpoint") -> None:
+    """Write ``state`` to ``path`` atomically (:func:`write_atomic`)."""
+    write_atomic(
+        path,
+        lambda f: torch.save(state, f),
+        what,
+        lambda: f"the previous {what} is kept" if path.exists() else f"there was no earlier {what}",
+    )
 
 
 def check_env_layout(state: dict[str, Any], env: Any, path: Path) -> None:
@@ -71,20 +84,13 @@ def kept_name(step: int) -> str:
 
 
 def copy(src: Path, dst: Path, what: str = "checkpoint copy") -> None:
-    """Copy ``src`` to ``dst`` atomically, disk errors reported as :func:`save` reports them."""
-    tmp = dst.with_name(dst.name + ".tmp")
-    handling = sys.exc_info()[1]
-    try:
-        shutil.copyfile(src, tmp)
-        with tmp.open("rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, dst)
-    except BaseException as err:
-        tmp.unlink(missing_ok=True)
-        disk = os_error_in(err, stop=handling)
-        if disk is not None and not isinstance(err, KeyboardInterrupt):
-            raise OSError(disk.errno, f"cannot write {what} {dst}: {disk.strerror}; {src} is kept") from None
-        raise
+    """Copy ``src`` to ``dst`` atomically (:func:`write_atomic`)."""
+
+    def fill(f: IO[bytes]) -> None:
+        with src.open("rb") as source:
+            shutil.copyfileobj(source, f)
+
+    write_atomic(dst, fill, what, lambda: f"{src} is kept")
 
 
 def os_error_in(err: BaseException, stop: BaseException | None = None) -> OSError | None:
