@@ -278,15 +278,12 @@ def markdown(rows: list[dict[str, Any]], runs: list[OfflineRun]) -> str:
     return "\n".join(lines)
 
 
-def _curve(run: OfflineRun, column: str) -> list[tuple[float, float]]:
-    return [(row["update"], row[column]) for row in run.rows if math.isfinite(row.get(column, math.nan))]
-
-
 def convergence(run: OfflineRun, column: str = "heldout_consistency") -> dict[str, float]:
     """How one run's logged ``column`` ends: its relative change over the last quarter of the
     updates (from the last logged update at or before 3/4 of them), the update where it was lowest
     and how far above that lowest value it ended (relative)."""
-    curve = _curve(run, column)
+    updates, values = offline_fit.curve(run, column)
+    curve = list(zip(updates.tolist(), values.tolist()))
     if len(curve) < 2:
         return {}
     end_u, end = curve[-1]
