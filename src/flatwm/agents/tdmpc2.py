@@ -130,24 +130,22 @@ class TDMPC2Agent:
 
     @torch.no_grad()
     def value_estimate(self, obs: Tensor) -> float:
-        """V-hat(s) = the mean over Q-heads of Q(z, mean policy action), z the encoded ``obs``."""
-        z = self.model.encode(obs.to(self.device, torch.float32).unsqueeze(0))
+        """V-hat(s) = the mean over Q-heads of Q(z, mean policy action), z the encoded ``obs`` (the
+        policy's noise is drawn, as when acting)."""
+        return float(self._values(obs.unsqueeze(0))[0])
+
+    def _values(self, obs: Tensor) -> Tensor:
+        z = self.model.encode(obs.to(self.device, torch.float32))
         _, info = self.model.pi(z)
-        return float(self.model.two_hot.decode(self.model.Q(z, info["mean"])).mean())
+        return self.model.two_hot.decode(self.model.Q(z, info["mean"])).mean(0).reshape(-1)  # heads averaged
 
     @torch.no_grad()
     def value_estimates(self, obs: Tensor) -> Tensor:
         """V-hat of each of a batch of observations (B, ...) -> (B,), float64 on the CPU. The encoder
         has no memory, so an episode's states can be valued after it, all at once. The policy's noise
         draws are undone, so valuing leaves every later random draw of the run as it was."""
-        out = []
         with torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else []):
-            for chunk in obs.split(512):
-                z = self.model.encode(chunk.to(self.device, torch.float32))
-                _, info = self.model.pi(z)
-                q = self.model.two_hot.decode(self.model.Q(z, info["mean"]))  # (heads, B, 1)
-                out.append(q.mean(0).reshape(-1).double().cpu())
-        return torch.cat(out)
+            return torch.cat([self._values(chunk).double().cpu() for chunk in obs.split(512)])
 
     # ---- learning -------------------------------------------------------------------------
 
