@@ -288,6 +288,14 @@ def save_loop(trainer: Any, with_buffer: bool = False) -> None:
     )
 
 
+def stop_preempted(trainer: Any, signal_name: str, mid_episode: bool) -> None:
+    """A training loop's (``Trainer`` or ``StreamTrainer``) stop on a scheduler's signal: a checkpoint
+    with the replay (the run must resume), ``preempted.json``, and :class:`preempt.Preempted`."""
+    trainer.save(with_buffer=True)
+    preempt.record(trainer.run_dir, signal_name, trainer.state.step, mid_episode)
+    raise preempt.Preempted(signal_name, trainer.state.step, trainer.checkpoint_path)
+
+
 def keep_due_checkpoints(trainer: Any, saved: bool = False) -> None:
     """Keep a copy of the checkpoint for every ``keep_checkpoints`` step reached and not yet kept
     (a resumed run keeps those it had), checkpointing first unless ``saved`` (the checkpoint was
@@ -431,9 +439,7 @@ class Trainer:
     def _preempt(self, signal_name: str, mid_episode: bool) -> None:
         """Checkpoint here (mid-episode too, with the environment's snapshot), say so, and stop."""
         self.state.mid_episode = mid_episode
-        self.save(with_buffer=True)
-        preempt.record(self.run_dir, signal_name, self.state.step, mid_episode)
-        raise preempt.Preempted(signal_name, self.state.step, self.checkpoint_path)
+        stop_preempted(self, signal_name, mid_episode)
 
     def train(self) -> LoopState:
         cfg, s, env = self.cfg, self.state, self.env

@@ -37,6 +37,7 @@ from flatwm.train.loop import (
     open_logger,
     restore_loop,
     save_loop,
+    stop_preempted,
 )
 
 
@@ -113,9 +114,7 @@ class StreamTrainer:
         try:
             while True:
                 if guard.requested:  # between two steps: the checkpoint holds the emulator mid-episode, exactly
-                    self.save(with_buffer=True)
-                    preempt.record(self.run_dir, guard.requested, s.step, mid_episode=not s.done)
-                    raise preempt.Preempted(guard.requested, s.step, self.checkpoint_path)
+                    stop_preempted(self, guard.requested, mid_episode=not s.done)
                 periodic = cfg.checkpoint_freq > 0 and 0 < s.next_checkpoint <= s.step
                 if periodic:
                     while s.next_checkpoint <= s.step:
