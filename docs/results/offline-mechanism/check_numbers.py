@@ -15,6 +15,7 @@ quoted figure in ``CLAIMS`` must appear in the README exactly as recomputed here
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import re
 import sys
@@ -211,6 +212,7 @@ COMPARED_ROWS = [
 NAMES = {"random": "random", "planner": "planned"}
 
 
+@functools.cache
 def comparison_rows() -> list[dict[str, str]]:
     import csv
 
@@ -220,7 +222,6 @@ def comparison_rows() -> list[dict[str, str]]:
 
 
 def comparisons_table() -> str:
-    rows = comparison_rows()
     lines = [
         "| cell | rho | equal updates | equal fit | equal compute | r0 stopped early | both early |",
         "|---|---|---|---|---|---|---|",
@@ -228,12 +229,7 @@ def comparisons_table() -> str:
     for task, dataset, updates, rho in COMPARED_ROWS:
         cells = []
         for comparison in ("updates", "fit", "compute", "early", "both_early"):
-            r = next(
-                x
-                for x in rows
-                if x["task"] == f"dmc/{task}" and x["dataset"] == dataset and x["updates"] == str(updates)
-                and float(x["rho"]) == rho and x["comparison"] == comparison and x["quantity"] == HC
-            )  # fmt: skip
+            r = comparison_row(task, dataset, updates, rho, comparison)
             mark = ("\\*" if float(r["p_two_bh"]) < 0.05 else "") + ("H" if float(r["p_two_holm"]) < 0.05 else "")
             cells.append(f"{pct(float(r['rel']))} ({float(r['p_two']):.2g}{mark})")
         name = f"{task.split('-')[0]} {NAMES[dataset]} {updates:,}"
@@ -247,13 +243,18 @@ def comparison_counts(updates: int) -> str:
     return f"{len(rows)} at {updates:,} updates: {raw} raw p < 0.05, {bh} BH, {holm} Holm"
 
 
-def comparison(task: str, dataset: str, updates: int, rho: float, comp: str, key: str) -> float:
+def comparison_row(task: str, dataset: str, updates: int, rho: float, comp: str) -> dict[str, str]:
+    """The held-out consistency loss's row of one comparison, from the reports' comparisons.csv."""
     return next(
-        float(x[key])
+        x
         for x in comparison_rows()
         if x["task"] == f"dmc/{task}" and x["dataset"] == dataset and x["updates"] == str(updates)
         and float(x["rho"]) == rho and x["comparison"] == comp and x["quantity"] == HC
     )  # fmt: skip
+
+
+def comparison(task: str, dataset: str, updates: int, rho: float, comp: str, key: str) -> float:
+    return float(comparison_row(task, dataset, updates, rho, comp)[key])
 
 
 def generated(text: str) -> str:
