@@ -76,3 +76,13 @@ def test_the_offline_studys_tables_and_quoted_figures_are_what_its_raw_runs_give
     done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "0 mismatches" in done.stdout
+
+
+def test_the_rho_zero_studys_summary_is_what_its_raw_runs_give() -> None:
+    pytest.importorskip("scipy.stats")
+    study = ROOT / "docs" / "results" / "rho-zero"
+    baselines = ROOT / "docs" / "results" / "offline-mechanism" / "runs" / "offline-tiny-radii"
+    command = [sys.executable, str(study / "variants.py"), "summary", "--out", str(study / "runs")]
+    done = subprocess.run([*command, "--baselines", str(baselines)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout == (study / "summary.md").read_text()

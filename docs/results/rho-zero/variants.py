@@ -16,7 +16,13 @@ The variants (``VARIANTS``):
   of the world model's on its own, instead of one norm over the whole world model;
 - ``redraw``: the second pass is the whole loss at w + e with new random draws (the Q-heads'
   dropout, the TD targets' policy noise), and its gradient trains every world-model weight (a
-  full-loss SAM whose second pass does not replay the first's draws).
+  full-loss SAM whose second pass does not replay the first's draws);
+- ``ema_twice``: the Q-heads' target networks take their soft update twice per update (an update
+  routine called once per pass), so the targets track the online heads about twice as fast.
+
+And one reference arm (``REFERENCES``), not a SAM implementation's change: ``lr_doubled``, flatwm's
+plain update at radius 0 with the learning rate doubled (6e-4; the encoder's stays 0.3 of it), which
+tells whether ``two_steps`` acts as anything more than a doubled step size.
 
     python docs/results/rho-zero/variants.py run --out RUNS [--variants two_steps,...] [--seeds 1,2,3] [--workers 2]
     python docs/results/rho-zero/variants.py summary --out RUNS --baselines TINY_RADII_RUNS > docs/results/rho-zero/summary.md
@@ -53,11 +59,13 @@ DESIGN: dict[str, Any] = {
     "threads": 1,
     "sam.rho": RHO,
 }
-VARIANTS = ("two_steps", "accumulate", "clip_separately", "redraw")
+VARIANTS = ("two_steps", "accumulate", "clip_separately", "redraw", "ema_twice")
+REFERENCES: dict[str, dict[str, Any]] = {"lr_doubled": {"sam.rho": 0.0, "lr": 6e-4}}
 QUANTITIES = (
     "heldout_consistency",
     "heldout_latent_16",
     "heldout_value_mae",
+    "heldout_value_centred_mae",
     "train_consistency",
     "heldout_lambda_max",
 )
@@ -107,6 +115,8 @@ def patched_update(variant: str):  # noqa: ANN201
         pi_info = self._update_pi(cache["zs"].detach())
         sam_stats.update(pi_info.pop("sam", {}))
         m.soft_update_target_Q(cfg.tau)
+        if variant == "ema_twice":
+            m.soft_update_target_Q(cfg.tau)
         m.eval()
         self.updates += 1
         info = {f"{k}_loss": float(v.detach()) for k, v in terms.items()}
@@ -128,8 +138,9 @@ def run_one(variant: str, seed: int, out: str) -> str:
         for f in run_dir.iterdir():
             if f.is_file():
                 f.unlink()
-    TDMPC2Agent.update = patched_update(variant)  # this worker process only
-    cfg = build(OfflineConfig, {**DESIGN, "seed": seed, "run_dir": str(run_dir)})
+    if variant in VARIANTS:
+        TDMPC2Agent.update = patched_update(variant)  # this worker process only
+    cfg = build(OfflineConfig, {**DESIGN, **REFERENCES.get(variant, {}), "seed": seed, "run_dir": str(run_dir)})
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "variant.json").write_text(json.dumps({"variant": variant, "doc": __doc__.split("\n\n")[1]}, indent=2))
     train_offline(cfg)
@@ -154,35 +165,65 @@ def finals(root: Path) -> dict[str, dict[int, dict[str, float]]]:
     return out
 
 
-def summary(out: Path, baselines: Path) -> str:
+def paired(x_runs: dict[int, dict[str, float]], ref: dict[int, dict[str, float]], q: str) -> tuple[float, float] | None:
+    """(mean paired change / |reference mean|, two-tailed paired-t p) over the shared seeds; None under 2."""
     from scipy import stats
+
+    seeds = sorted(set(x_runs) & set(ref))
+    if len(seeds) < 2 or x_runs is ref:
+        return None
+    x = [x_runs[s].get(q, math.nan) for s in seeds]
+    x0 = [ref[s].get(q, math.nan) for s in seeds]
+    d = [a - b for a, b in zip(x, x0)]
+    rel = sum(d) / len(d) / abs(sum(x0) / len(x0))
+    return rel, (float(stats.ttest_rel(x, x0).pvalue) if any(d) else 1.0)
+
+
+def summary(out: Path, baselines: Path) -> str:
+    from flatwm.report.stats import benjamini_hochberg, holm
 
     runs = {**finals(baselines), **finals(out)}
     base = runs.get("flatwm rho=0")
     if not base:
         raise SystemExit(f"no radius-0 run under {baselines}")
-    lines = [
-        "| variant | quantity | seeds | mean change against radius 0 | two-tailed p | against flatwm at 1e-8 | two-tailed p |",
-        "|---|---|---|---|---|---|---|",
-    ]
     plain = runs.get(f"flatwm rho={RHO:g}", {})
-    for variant in [f"flatwm rho={RHO:g}", *VARIANTS]:
-        if variant not in runs:
-            continue
+    rows = []
+    for variant in [f"flatwm rho={RHO:g}", *VARIANTS, *REFERENCES]:
+        for q in QUANTITIES if variant in runs else ():
+            rows.append((variant, q, paired(runs[variant], base, q), paired(runs[variant], plain, q)))
+    # the family: every test against radius 0 (the question asked of each variant)
+    tested = [i for i, r in enumerate(rows) if r[2] is not None]
+    raw = [rows[i][2][1] for i in tested]
+    adjusted = dict(zip(tested, zip(holm(raw), benjamini_hochberg(raw))))
+    lines = [
+        f"Against radius 0: {len(raw)} tests, one family; Holm and Benjamini-Hochberg over it.",
+        "",
+        "| variant | quantity | seeds | change against radius 0 | two-tailed p | Holm | BH | against flatwm at 1e-8 | two-tailed p |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+
+    def cell(t: tuple[float, float] | None) -> list[str]:
+        return ["-", "-"] if t is None else [f"{100 * t[0]:+.2f}%", f"{t[1]:.2g}"]
+
+    for i, (variant, q, vs0, vs_plain) in enumerate(rows):
+        h, b = (f"{a:.2g}" for a in adjusted[i]) if i in adjusted else ("-", "-")
+        c0 = cell(vs0)
+        lines.append(
+            f"| {variant} | {q} | {len(runs[variant])} | {c0[0]} | {c0[1]} | {h} | {b} | "
+            + " | ".join(cell(vs_plain))
+            + " |"
+        )
+    if "two_steps" in runs and "lr_doubled" in runs:
+        lines += [
+            "",
+            "two_steps against lr_doubled (does a second Adam step act as more than a doubled step size?):",
+            "",
+            "| quantity | change | two-tailed p |",
+            "|---|---|---|",
+        ]
         for q in QUANTITIES:
-            cells = []
-            for ref in (base, plain):
-                seeds = sorted(set(runs[variant]) & set(ref))
-                x = [runs[variant][s].get(q, math.nan) for s in seeds]
-                x0 = [ref[s].get(q, math.nan) for s in seeds]
-                if len(seeds) < 2 or ref is runs[variant]:
-                    cells += ["-", "-"]
-                    continue
-                d = [a - b for a, b in zip(x, x0)]
-                rel = sum(d) / len(d) / abs(sum(x0) / len(x0))
-                p = stats.ttest_rel(x, x0).pvalue if any(d) else 1.0
-                cells += [f"{100 * rel:+.2f}%", f"{p:.2g}"]
-            lines.append(f"| {variant} | {q} | {len(runs[variant])} | " + " | ".join(cells) + " |")
+            c = cell(paired(runs["two_steps"], runs["lr_doubled"], q))
+            lines.append(f"| {q} | {c[0]} | {c[1]} |")
     return "\n".join(lines) + "\n"
 
 
@@ -190,7 +231,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("command", choices=("run", "summary"))
     parser.add_argument("--out", type=Path, required=True, help="where the variants' runs go")
-    parser.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated, of {', '.join(VARIANTS)}")
+    names = (*VARIANTS, *REFERENCES)
+    parser.add_argument("--variants", default=",".join(names), help=f"comma-separated, of {', '.join(names)}")
     parser.add_argument("--seeds", default="1,2,3")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--baselines", type=Path, help="summary: the spec-tiny-radii sweep's runs (rho 0 and 1e-8)")
@@ -201,9 +243,9 @@ def main() -> int:
         print(summary(args.out, args.baselines), end="")
         return 0
     variants = [v for v in args.variants.split(",") if v]
-    bad = [v for v in variants if v not in VARIANTS]
+    bad = [v for v in variants if v not in names]
     if bad:
-        parser.error(f"--variants {','.join(bad)}: expected some of {', '.join(VARIANTS)}")
+        parser.error(f"--variants {','.join(bad)}: expected some of {', '.join(names)}")
     jobs = [(v, int(s), str(args.out)) for v in variants for s in args.seeds.split(",")]
     import multiprocessing as mp
 
