@@ -212,6 +212,10 @@ class RunConfig:
     steps: int = option(10_000_000, "environment steps (agent decisions) to train for")
     eval_freq: int = option(50_000, "evaluate every this many steps (at the next episode boundary)")
     eval_episodes: int = option(10, "episodes per evaluation")
+    final_eval_episodes: int = option(
+        0,
+        "episodes of the evaluation at the last step (a cheap learning curve, a precise final return); 0: eval_episodes",
+    )
     save_video: bool = option(
         False, "write each evaluation's first episode to <run_dir>/videos/step_<N>.mp4 (dmc, atari, humanoidbench)"
     )
@@ -272,6 +276,7 @@ class RunConfig:
                 "steps": at_least(1),
                 "eval_freq": at_least(1),
                 "eval_episodes": at_least(1),
+                "final_eval_episodes": at_least(0),
                 "checkpoint_freq": at_least(0),
                 "threads": (lambda v: v >= -1, ">= 1, 0 (torch's default) or -1 (follow the free cores)"),
                 "divergence_guard": at_least(0),

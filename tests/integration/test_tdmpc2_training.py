@@ -76,7 +76,8 @@ def sam_off_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 # updates tests/unit/test_tdmpc2_update.py checks against a naive SAM, train here in make test-slow
 SAM_VARIANTS = [
     {"sam.rho": 0.0},
-    {"sam.rho": 1e-3, "sam.target": "dynamics", **SHORT, "eval_first": False},  # no evaluation at step 0
+    # no evaluation at step 0, and a larger last one
+    {"sam.rho": 1e-3, "sam.target": "dynamics", **SHORT, "eval_first": False, "final_eval_episodes": 2},
     *(
         pytest.param(v, marks=pytest.mark.slow)
         for v in (
@@ -107,6 +108,8 @@ def test_smoke_training_writes_every_file(tmp_path: Path, variant: dict, request
     first = 0 if cfg.get("eval_first", True) else cfg["eval_freq"]
     expected = [str(s) for s in range(first, cfg["steps"] + 1, cfg["eval_freq"])]
     assert [r["step"] for r in evals] == expected and len(expected) >= 2
+    episodes = [cfg["eval_episodes"]] * (len(expected) - 1) + [cfg.get("final_eval_episodes") or cfg["eval_episodes"]]
+    assert [int(r["episodes"]) for r in evals] == episodes
     assert all(float(r["episode_reward"]) >= 0 or cfg["task"] != TINY["task"] for r in evals)
     assert all(r["seed"] == "1" for r in evals)
     train_rows = rows(run_dir / "train.csv")
@@ -116,7 +119,7 @@ def test_smoke_training_writes_every_file(tmp_path: Path, variant: dict, request
     # episodic=auto: gym tasks may terminate, so they train a termination head; dm_control's do not
     assert ("termination_loss" in train_rows[-1]) == cfg["task"].startswith("gym/")
     values = rows(run_dir / "value_error.csv")
-    assert len(values) == len(expected) and all(
+    assert len(values) == sum(episodes) and all(
         abs(float(v["v_hat"]) - float(v["v_mc"])) == pytest.approx(float(v["abs_error"])) for v in values
     )
     saved = json.loads((run_dir / "config.json").read_text())

@@ -185,6 +185,7 @@ def evaluate(
             row |= {"states": n, **{f"{k}_states": v for k, v in error_summary(errors).items()}}
         values.append(row)
     summary = {
+        "episodes": len(returns),
         "episode_reward": float(np.mean(returns)),
         "episode_reward_std": float(np.std(returns)),
         "episode_success": float(np.mean(successes)),
@@ -201,17 +202,19 @@ def evaluate(
 
 
 def evaluate_and_log(trainer: Any, bar: Any) -> None:
-    """Evaluate a training loop's agent (``Trainer`` or ``StreamTrainer``) now, log the summary to
+    """Evaluate a training loop's agent (``Trainer`` or ``StreamTrainer``) now (``final_eval_episodes``
+    episodes at the last step where set, else ``eval_episodes``), log the summary to
     ``eval.csv`` and each episode's values to ``value_error.csv``, and write the video if asked."""
     cfg, step = trainer.cfg, trainer.state.step
+    episodes = cfg.final_eval_episodes if cfg.final_eval_episodes and step >= cfg.steps else cfg.eval_episodes
     video = trainer.run_dir / "videos" / f"step_{step}.mp4" if cfg.save_video else None
     from tqdm import tqdm
 
     # planning makes evaluation the slowest part of a short run: it gets a bar (decisions) of its own
-    total = cfg.eval_episodes * trainer.env.max_episode_steps
+    total = episodes * trainer.env.max_episode_steps
     with tqdm(total=total, desc="evaluating", unit="act", disable=bar.disable, leave=False, dynamic_ncols=True) as ev:
         summary, values = evaluate(
-            trainer.agent, trainer.env, cfg.eval_episodes, trainer.agent.discount, video, tick=lambda: ev.update(1)
+            trainer.agent, trainer.env, episodes, trainer.agent.discount, video, tick=lambda: ev.update(1)
         )
     bar.unpause()  # the step bar's rate and ETA leave the evaluation's time out
     trainer.logger.log("eval", {**trainer._common(), **summary, "seed": cfg.seed})

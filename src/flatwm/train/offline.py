@@ -59,6 +59,7 @@ ONLINE_ONLY = (
     "eval_freq",
     "eval_first",
     "eval_episodes",
+    "final_eval_episodes",
     "save_video",
     "seed_steps",
     "buffer_size",
