@@ -86,3 +86,29 @@ def test_the_rho_zero_studys_summary_is_what_its_raw_runs_give() -> None:
     done = subprocess.run([*command, "--baselines", str(baselines)], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout == (study / "summary.md").read_text()
+
+
+def test_the_online_reports_paired_tests_are_what_an_independent_recomputation_gives(tmp_path: Path) -> None:
+    """flatwm report's "Each SAM arm against radius 0" on the re-trained cpu-mini runs against
+    docs/results/online-cpu/check_returns.py (stdlib + scipy), and a changed figure is caught."""
+    pytest.importorskip("scipy.stats")
+    pytest.importorskip("matplotlib")
+    from flatwm.cli import main
+
+    runs = ROOT / "docs" / "results" / "kernel-fix" / "cpu-mini-retrained"
+    assert main(["report", str(runs), "--out", str(tmp_path), "--sam-cost", "1.3"]) == 0
+    script = [sys.executable, str(ROOT / "docs" / "results" / "online-cpu" / "check_returns.py"), str(runs)]
+    done = subprocess.run(
+        [*script, "--sam-cost", "1.3", "--report", str(tmp_path / "report.md")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "6 tests checked" in done.stdout and "0 mismatches" in done.stdout
+    report = tmp_path / "report.md"
+    report.write_text(report.read_text().replace("| 165.7 | 176.1 |", "| 165.7 | 186.1 |", 1))
+    done = subprocess.run(
+        [*script, "--sam-cost", "1.3", "--report", str(report)], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 1 and "radius 0: report 186.1, recomputed 176.1" in done.stderr
