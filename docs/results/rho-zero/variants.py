@@ -18,11 +18,11 @@ The variants (``VARIANTS``):
   dropout, the TD targets' policy noise), and its gradient trains every world-model weight (a
   full-loss SAM whose second pass does not replay the first's draws);
 - ``ema_twice``: the Q-heads' target networks take their soft update twice per update (an update
-  routine called once per pass), so the targets track the online heads about twice as fast.
-
-And one reference arm (``REFERENCES``), not a SAM implementation's change: ``lr_doubled``, flatwm's
-plain update at radius 0 with the learning rate doubled (6e-4; the encoder's stays 0.3 of it), which
-tells whether ``two_steps`` acts as anything more than a doubled step size.
+  routine called once per pass), so the targets track the online heads about twice as fast;
+- ``lr_doubled``: not a SAM implementation's change but the reference for ``two_steps``: the world
+  model's Adam learning rates doubled (6e-4, the encoder's 0.3 of it), the policy's unchanged, so
+  it tells whether a second step acts as more than a doubled world-model step size (two Adam steps
+  on one gradient also advance the moments and the bias correction twice).
 
     python docs/results/rho-zero/variants.py run --out RUNS [--variants two_steps,...] [--seeds 1,2,3] [--workers 2]
     python docs/results/rho-zero/variants.py summary --out RUNS --baselines TINY_RADII_RUNS > docs/results/rho-zero/summary.md
@@ -59,8 +59,7 @@ DESIGN: dict[str, Any] = {
     "threads": 1,
     "sam.rho": RHO,
 }
-VARIANTS = ("two_steps", "accumulate", "clip_separately", "redraw", "ema_twice")
-REFERENCES: dict[str, dict[str, Any]] = {"lr_doubled": {"sam.rho": 0.0, "lr": 6e-4}}
+VARIANTS = ("two_steps", "accumulate", "clip_separately", "redraw", "ema_twice", "lr_doubled")
 QUANTITIES = (
     "heldout_consistency",
     "heldout_latent_16",
@@ -109,6 +108,10 @@ def patched_update(variant: str):  # noqa: ANN201
             torch.nn.utils.clip_grad_norm_(rest, cfg.grad_clip_norm)
         else:
             grad_norm = torch.nn.utils.clip_grad_norm_(m.parameters(), cfg.grad_clip_norm)
+        if variant == "lr_doubled" and not getattr(self, "lr_doubled", False):
+            for group in self.optim.param_groups:  # the world model's groups only: pi_optim is apart
+                group["lr"] *= 2
+            self.lr_doubled = True
         self.optim.step()
         if variant == "two_steps":
             self.optim.step()
@@ -138,9 +141,8 @@ def run_one(variant: str, seed: int, out: str) -> str:
         for f in run_dir.iterdir():
             if f.is_file():
                 f.unlink()
-    if variant in VARIANTS:
-        TDMPC2Agent.update = patched_update(variant)  # this worker process only
-    cfg = build(OfflineConfig, {**DESIGN, **REFERENCES.get(variant, {}), "seed": seed, "run_dir": str(run_dir)})
+    TDMPC2Agent.update = patched_update(variant)  # this worker process only
+    cfg = build(OfflineConfig, {**DESIGN, "seed": seed, "run_dir": str(run_dir)})
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "variant.json").write_text(json.dumps({"variant": variant, "doc": __doc__.split("\n\n")[1]}, indent=2))
     train_offline(cfg)
@@ -188,7 +190,7 @@ def summary(out: Path, baselines: Path) -> str:
         raise SystemExit(f"no radius-0 run under {baselines}")
     plain = runs.get(f"flatwm rho={RHO:g}", {})
     rows = []
-    for variant in [f"flatwm rho={RHO:g}", *VARIANTS, *REFERENCES]:
+    for variant in [f"flatwm rho={RHO:g}", *VARIANTS]:
         for q in QUANTITIES if variant in runs else ():
             rows.append((variant, q, paired(runs[variant], base, q), paired(runs[variant], plain, q)))
     # the family: every test against radius 0 (the question asked of each variant)
@@ -231,8 +233,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("command", choices=("run", "summary"))
     parser.add_argument("--out", type=Path, required=True, help="where the variants' runs go")
-    names = (*VARIANTS, *REFERENCES)
-    parser.add_argument("--variants", default=",".join(names), help=f"comma-separated, of {', '.join(names)}")
+    parser.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated, of {', '.join(VARIANTS)}")
     parser.add_argument("--seeds", default="1,2,3")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--baselines", type=Path, help="summary: the spec-tiny-radii sweep's runs (rho 0 and 1e-8)")
@@ -243,9 +244,9 @@ def main() -> int:
         print(summary(args.out, args.baselines), end="")
         return 0
     variants = [v for v in args.variants.split(",") if v]
-    bad = [v for v in variants if v not in names]
+    bad = [v for v in variants if v not in VARIANTS]
     if bad:
-        parser.error(f"--variants {','.join(bad)}: expected some of {', '.join(names)}")
+        parser.error(f"--variants {','.join(bad)}: expected some of {', '.join(VARIANTS)}")
     jobs = [(v, int(s), str(args.out)) for v in variants for s in args.seeds.split(",")]
     import multiprocessing as mp
 
