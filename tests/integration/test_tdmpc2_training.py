@@ -7,6 +7,7 @@ burst are too. One dm_control run with SAM off serves the smoke test and the CLI
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import signal
@@ -110,6 +111,9 @@ def test_smoke_training_writes_every_file(tmp_path: Path, variant: dict, request
     assert [r["step"] for r in evals] == expected and len(expected) >= 2
     episodes = [cfg["eval_episodes"]] * (len(expected) - 1) + [cfg.get("final_eval_episodes") or cfg["eval_episodes"]]
     assert [int(r["episodes"]) for r in evals] == episodes
+    with (run_dir / "eval.csv").open() as f:  # the evaluation's own wall time, a part of elapsed_time
+        timed = [(float(r["eval_seconds"]), float(r["elapsed_time"])) for r in csv.DictReader(f)]
+    assert all(0 < seconds <= elapsed for seconds, elapsed in timed)
     assert all(float(r["episode_reward"]) >= 0 or cfg["task"] != TINY["task"] for r in evals)
     assert all(r["seed"] == "1" for r in evals)
     train_rows = rows(run_dir / "train.csv")

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 # the columns of a run's logs that are wall times: they differ between two runs of one config
-CLOCK = frozenset({"elapsed_time", "steps_per_second", "time/world_model_s", "time/actor_critic_s"})
+CLOCK = frozenset({"elapsed_time", "steps_per_second", "eval_seconds", "time/world_model_s", "time/actor_critic_s"})
 
 
 def rows(path: Path) -> list[dict[str, str]]:

@@ -212,10 +212,12 @@ def evaluate_and_log(trainer: Any, bar: Any) -> None:
 
     # planning makes evaluation the slowest part of a short run: it gets a bar (decisions) of its own
     total = episodes * trainer.env.max_episode_steps
+    started = time.perf_counter()
     with tqdm(total=total, desc="evaluating", unit="act", disable=bar.disable, leave=False, dynamic_ncols=True) as ev:
         summary, values = evaluate(
             trainer.agent, trainer.env, episodes, trainer.agent.discount, video, tick=lambda: ev.update(1)
         )
+    summary["eval_seconds"] = time.perf_counter() - started  # elapsed_time includes it: what training cost is the rest
     bar.unpause()  # the step bar's rate and ETA leave the evaluation's time out
     trainer.logger.log("eval", {**trainer._common(), **summary, "seed": cfg.seed})
     for row in values:
