@@ -51,6 +51,10 @@ def test_diagnose_measures_named_splits_and_theorem_1_terms(tmp_path: Path) -> N
         top = split["hessian_top_eigenvalues"]
         assert top[0] >= top[1] and split["lambda_max"] == top[0] > 0
         assert len(split["per_batch_lambda_max"]) == min(8, split["batches"])
+        # the open-loop errors (k = 1..16), on at most 1,024 windows spread over the split's episodes
+        loop = split["open_loop"]
+        assert len(loop["latent"]) == len(loop["reward"]) == 16 and 0 < loop["windows"] <= 1024
+        assert all(e > 0 for e in loop["latent"])
     # the common dataset: collected once, stated behaviour and seed, the same for every run
     data = torch.load(common / "dmc-cartpole-swingup.pt", weights_only=False)
     assert data["seed"] == 0 and data["behaviour"].startswith("uniform random") and len(data["episodes"]) == 2

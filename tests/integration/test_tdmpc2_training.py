@@ -201,9 +201,31 @@ def test_killed_run_resumes_to_the_same_result(
     from flatwm.diagnostics.run import diagnose_run, find_runs
 
     assert find_runs(tmp_path, "checkpoint_60.pt") == [cut]
-    r = diagnose_run(cut, k=1, max_iter=3, theorem_episodes=0, spread_batches=1, checkpoint_name="checkpoint_60.pt")
+    r = diagnose_run(
+        cut, k=1, max_iter=3, theorem_episodes=0, spread_batches=1, checkpoint_name="checkpoint_60.pt",
+        open_loop=4, open_loop_windows=10**6,
+    )  # fmt: skip
     saved = json.loads((cut / "diagnostics_60.json").read_text())
     assert saved["checkpoint"] == "checkpoint_60.pt" and saved["step"] == 100 == r["step"]
+    # the open-loop errors on every window of the replay, against the model's verbs by hand
+    from flatwm.config import from_dict
+    from flatwm.train.run import setup
+
+    state = checkpoint.load(cut / "checkpoint_60.pt")
+    _, agent, _ = setup(from_dict(TDMPC2Config, {**state["config"], "device": "cpu"}))
+    agent.load_state_dict(state["agent"])
+    agent.model.eval()
+    errors: list[list[float]] = [[] for _ in range(4)]
+    with torch.no_grad():
+        for ep in state["buffer"]["episodes"]:  # entry t holds obs_t and the action and reward that led to it
+            for t in range(ep["obs"].shape[0] - 4):
+                z = agent.model.encode(ep["obs"][t])
+                for k in range(4):
+                    z = agent.model.next(z, ep["action"][t + k + 1])
+                    errors[k].append(float(((z - agent.model.encode(ep["obs"][t + k + 1])) ** 2).mean()))
+    loop = saved["splits"]["train"]["open_loop"]
+    assert loop["windows"] == len(errors[0]) == 50 + 1 - 4  # one episode filed by step 100: 51 entries
+    assert loop["latent"] == pytest.approx([sum(e) / len(e) for e in errors], rel=1e-5)
     assert not (cut / "diagnostics.json").exists()
     assert cli.main(["diagnose", str(cut), "--checkpoint", "../checkpoint.pt"]) == 2
 

@@ -43,7 +43,11 @@ def run(
     )
     (d / "train.csv").write_text(f"step,steps_per_second\n500,{2 * sps}\n1000,{sps}\n")
     if lam is not None:
-        split = {"lambda_max": lam, "per_batch_spread": {"mean": 2 * lam, "std": 1.0, "min": lam, "max": 3 * lam}}
+        split = {
+            "lambda_max": lam,
+            "per_batch_spread": {"mean": 2 * lam, "std": 1.0, "min": lam, "max": 3 * lam},
+            "open_loop": {"windows": 8, "latent": [lam / 1e4, lam / 1e3], "reward": [0.1, 0.2]},
+        }
         terms = {
             "name": "the bound's computable part (Omega omitted)",
             "episodes": 1,
@@ -96,6 +100,11 @@ def test_hessian_value_error_and_overhead(runs: Path, tmp_path: Path) -> None:
     t, p = paired_t_test([142.0, 144.0], [91.0, 94.0])
     assert f"| dmc/humanoid-run | 0.001 | -50.5 | {t:.2f} | {p:.3f} | 2 |" in text
     assert "lambda_max on the train split, tdmpc2_sam against tdmpc2, paired by seed" in text
+    # the open-loop latent error at its longest horizon (k = 2 here): lambda_max / 1000 by construction
+    assert "### Open-loop latent error at k = 2" in text
+    assert f"| dmc/humanoid-run | train | tdmpc2 | 0 | 2 | 0.143 ± {sem([0.142, 0.144]):.2g} |" in text
+    t, p = paired_t_test([0.142, 0.144], [0.091, 0.094])
+    assert f"| dmc/humanoid-run | 0.001 | -0.0505 | {t:.2f} | {p:.3f} | 2 |" in text
     terms = "| 0.143 | 1.43 | 14.3 | 500 | 0.169 | 14.3 ± 0.1 |"
     assert "| dmc/humanoid-run | tdmpc2 | 0 | 2 " + terms in text  # Theorem 1's terms, means over the two runs
     assert "abs(V - V-hat) on the diagnosed episodes, tdmpc2_sam against tdmpc2" in text

@@ -92,6 +92,15 @@ def build_parser() -> argparse.ArgumentParser:
     diagnose.add_argument(
         "--slq", action="store_true", help="also the eigenvalue density (stochastic Lanczos quadrature) and its plot"
     )
+    diagnose.add_argument(
+        "--open-loop",
+        type=int,
+        default=16,
+        help="TD-MPC2: the open-loop latent and reward errors for k = 1..K on each split (0: none)",
+    )
+    diagnose.add_argument(
+        "--open-loop-windows", type=int, default=1024, help="windows of K steps, spread evenly, they are measured on"
+    )
     report = sub.add_parser("report", help="tables and figures over run directories: flatwm report RUNS... --out DIR")
     report.add_argument("runs", nargs="+", help="run directories, or folders of them (a sweep's)")
     report.add_argument("--out", default="report", help="where report.md and its figures go")

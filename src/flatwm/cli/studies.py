@@ -86,6 +86,8 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
                 seed=args.seed,
                 spread_batches=args.spread_batches,
                 checkpoint_name=args.checkpoint,
+                open_loop=args.open_loop,
+                open_loop_windows=args.open_loop_windows,
             )
         except (ValueError, KeyError, TypeError, OSError, ImportError, RuntimeError) as err:
             # one bad run stops no other

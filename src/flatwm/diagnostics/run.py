@@ -8,7 +8,11 @@ splits of whole windows (``flatwm.diagnostics.splits``: ``train``, what the run 
   paper's Table 8: TD-MPC2's consistency loss, *not* multiplied by ``consistency_coef``;
   TWISTER's dynamics KL on the TSSM), by Hessian-vector products of the loss over all of the
   split's batches, and beside it the spread of the own lambda_max of some of its batches;
-* optionally its eigenvalue density by stochastic Lanczos quadrature (with a plot).
+* optionally its eigenvalue density by stochastic Lanczos quadrature (with a plot);
+* (TD-MPC2) the open-loop latent and reward errors for ``k = 1..K`` on fixed windows of the split's
+  episodes, spread evenly over every start, each window counted once
+  (``flatwm.diagnostics.heldout``: the offline study's measure, so an online run's model compares
+  with an offline one's).
 
 And the computable terms of the paper's Theorem 1 (TD-MPC2), on fresh greedy episodes of the
 evaluated policy (the checkpoint's agent, ``eval_mode``; environment and torch seeded with
@@ -33,6 +37,7 @@ from flatwm.agents import agent_module
 from flatwm.config import from_dict
 from flatwm.diagnostics._params import param_list
 from flatwm.diagnostics.density import density, hessian_spectrum_slq
+from flatwm.diagnostics.heldout import fixed_windows, rollout_errors
 from flatwm.diagnostics.hessian import hessian_top_eigen, hessian_top_eigenvalues
 from flatwm.diagnostics.sharpness import first_order_sharpness, squared_gradient_norm
 from flatwm.diagnostics.splits import (
@@ -205,15 +210,24 @@ def diagnose_run(
     seed: int = 0,
     spread_batches: int = 8,
     checkpoint_name: str = checkpoint.CHECKPOINT,
+    open_loop: int = 16,
+    open_loop_windows: int = 1024,
 ) -> dict[str, Any]:
     """Diagnose ``run_dir``'s ``checkpoint_name`` on ``splits`` into :func:`output_name`; ``common``
     is the folder of the common datasets (one file per task, collected there with
-    ``common_episodes`` and ``common_seed`` when missing)."""
+    ``common_episodes`` and ``common_seed`` when missing); ``open_loop`` the longest open-loop
+    horizon K measured on ``open_loop_windows`` windows (0: none)."""
     bad = [s for s in splits if s not in SPLITS]
     if bad or not splits:
         raise ValueError(f"splits must be some of {list(SPLITS)}, got {list(splits)}")
     if not (isinstance(spread_batches, int) and spread_batches >= 1):
         raise ValueError(f"spread_batches must be an integer >= 1, got {spread_batches!r}")
+    if not (
+        isinstance(open_loop, int) and open_loop >= 0 and isinstance(open_loop_windows, int) and open_loop_windows >= 1
+    ):
+        raise ValueError(
+            f"open_loop must be an integer >= 0 (0: none) and open_loop_windows >= 1, got {open_loop!r}, {open_loop_windows!r}"
+        )
     if "common" in splits and common is None:
         raise ValueError("the common split needs the folder of the common datasets (--common DIR)")
     path = run_dir / checkpoint_name
@@ -247,6 +261,7 @@ def diagnose_run(
         for name in splits:
             if name == "train":
                 split = train_split(cfg, state, env.max_episode_steps)
+                episodes = list(state["buffer"].get("episodes", []))
             else:
                 assert common is not None
                 path = common_path(common, cfg.task)
@@ -258,7 +273,10 @@ def diagnose_run(
                 if "episodes" not in state["buffer"]:
                     raise ValueError(f"the common split is defined for episode replays (TD-MPC2), not {saved['agent']}")
                 split = common_split(data, cfg.horizon, cfg.batch_size, path)
+                episodes = data["episodes"]
             result["splits"][name] = split_curvature(agent, split, k, max_iter, seed, slq, spread_batches)
+            if open_loop and episodes:
+                result["splits"][name]["open_loop"] = open_loop_errors(agent, episodes, open_loop, open_loop_windows)
             if slq:
                 suffix = output_name(checkpoint_name).removeprefix("diagnostics").removesuffix(".json")
                 density = run_dir / f"hessian_density_{name}{suffix}.png"
@@ -272,6 +290,23 @@ def diagnose_run(
         env.close()
     (run_dir / output_name(checkpoint_name)).write_text(json.dumps(result, indent=2) + "\n")
     return result
+
+
+def open_loop_errors(agent: Any, episodes: list[dict[str, torch.Tensor]], horizon: int, windows: int) -> dict[str, Any]:
+    """The open-loop latent MSE and mean absolute reward error for ``k = 1..horizon`` on ``windows``
+    windows of ``episodes`` spread evenly over every start (fewer where fewer exist)."""
+    try:
+        fixed = fixed_windows(episodes, horizon, windows)
+    except ValueError as err:  # episodes shorter than the horizon: say so in the output, measure the rest
+        return {"not_computed": str(err)}
+    errors = rollout_errors(agent, fixed)
+    return {
+        "definition": f"the dynamics rolled k = 1..{horizon} steps from the encoded z_t under the logged actions, "
+        "against the encoded z_(t+k) (MSE over latent dims); the reward error |R - r| along the same rollout",
+        "windows": fixed.count,
+        "latent": errors["latent"],
+        "reward": errors["reward"],
+    }
 
 
 def _plot_density(path: Path, slq: dict[str, Any], task: str, split: str) -> None:

@@ -258,6 +258,7 @@ def hessian_section(records: list[RunRecord], treated: str = "tdmpc2_sam", contr
             f"lambda_max on the {split} split",
             "flatter",
         )
+    lines += _open_loop_lines(found, splits, treated, control)
     lines += _theorem_lines(found, treated, control)
     if missing:
         lines.append(f"\n{missing} run(s) have no diagnostics.json and are left out.")
@@ -267,6 +268,63 @@ def hessian_section(records: list[RunRecord], treated: str = "tdmpc2_sam", contr
             "run `flatwm diagnose` on their checkpoints again."
         )
     return "\n".join(lines + torn) + "\n"
+
+
+def _open_loop_lines(
+    found: dict[tuple[str, str, float], list[tuple[RunRecord, dict[str, Any]]]],
+    splits: list[str],
+    treated: str,
+    control: str,
+) -> list[str]:
+    """The open-loop latent error at its longest horizon per split and arm (``flatwm diagnose``
+    measures it for TD-MPC2), with the paired tests."""
+
+    def last(d: dict[str, Any], split: str) -> float | None:
+        loop = d["splits"].get(split, {}).get("open_loop", {})
+        return loop["latent"][-1] if loop.get("latent") else None
+
+    measured = [
+        (key, r, d, split)
+        for key, group in found.items()
+        for r, d in group
+        for split in splits
+        if last(d, split) is not None
+    ]
+    if not measured:
+        return []
+    horizon = len(next(d["splits"][split]["open_loop"]["latent"] for _, _, d, split in measured))
+    lines = [
+        "",
+        f"### Open-loop latent error at k = {horizon}",
+        "",
+        f"The dynamics rolled {horizon} steps from the encoded z_t under the logged actions against the encoded "
+        f"z_(t+{horizon}) (MSE over latent dims), on fixed windows of the split spread evenly over every start.",
+        "",
+        f"| task | split | method | rho | runs | latent error, k={horizon} (mean ± SEM) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for split in splits:
+        for (task, method, rho), group in sorted(found.items()):
+            values = [v for _, d in group if (v := last(d, split)) is not None]
+            if values:
+                spread = (
+                    f" ± {sem(values):.2g}" if len(values) > 1 else " (one seed)"
+                )  # small numbers: significant digits
+                lines.append(
+                    f"| {task} | {split} | {method} | {rho:g} | {len(values)} | {np.mean(values):.3g}{spread} |"
+                )
+    for split in splits:
+        values = {
+            key: {r.seed: v for r, d in group if (v := last(d, split)) is not None} for key, group in found.items()
+        }
+        lines += _paired_table(
+            paired_rows({k: v for k, v in values.items() if v}, treated, control, lower_is_better=True),
+            treated,
+            control,
+            f"the open-loop latent error at k = {horizon} on the {split} split",
+            "lower",
+        )
+    return lines
 
 
 def _theorem_lines(
