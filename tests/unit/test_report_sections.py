@@ -12,6 +12,7 @@ from flatwm.report.load import load_runs
 from flatwm.report.sections import (
     attachment_section,
     hessian_section,
+    kept_diagnostics,
     overhead_section,
     radius_rows,
     radius_section,
@@ -108,6 +109,19 @@ def test_hessian_value_error_and_overhead(runs: Path, tmp_path: Path) -> None:
     terms = "| 0.143 | 1.43 | 14.3 | 500 | 0.169 | 14.3 ± 0.1 |"
     assert "| dmc/humanoid-run | tdmpc2 | 0 | 2 " + terms in text  # Theorem 1's terms, means over the two runs
     assert "abs(V - V-hat) on the diagnosed episodes, tdmpc2_sam against tdmpc2" in text
+    # a kept checkpoint's diagnosis (flatwm diagnose --checkpoint checkpoint_500.pt) is a section of its own
+    for d in runs.iterdir():
+        if (d / "diagnostics.json").exists():
+            kept = json.loads((d / "diagnostics.json").read_text())
+            kept["step"] = 500
+            kept["splits"]["train"]["lambda_max"] /= 2
+            (d / "diagnostics_500.json").write_text(json.dumps(kept))
+    assert kept_diagnostics(records) == ["diagnostics_500.json"]
+    text = hessian_section(records, name="diagnostics_500.json")
+    assert text.startswith(
+        "## Top Hessian eigenvalue of the dynamics loss at the kept checkpoint (diagnostics_500.json)"
+    )
+    assert "| dmc/humanoid-run | train | tdmpc2 | 0 | 2 | 71.5 ± 0.5 | 286 ± 1 | 500 | 141.6 |" in text
     text = value_error_section(records, tmp_path)
     # per run at step 1000: mean(seed, 3 seed) = 2 seed -> runs 2 and 4
     assert f"| dmc/humanoid-run | tdmpc2 | 1000 | 2 | 3.000 ± {sem([2.0, 4.0]):.3f} |" in text

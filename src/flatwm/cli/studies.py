@@ -129,6 +129,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     from flatwm.report.sections import (
         attachment_section,
         hessian_section,
+        kept_diagnostics,
         overhead_section,
         radius_section,
         value_error_section,
@@ -190,6 +191,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         attachment_section(records),
         value_error_section(records, out, treated, control),
         hessian_section(records, treated, control),
+        *(hessian_section(records, treated, control, name) for name in kept_diagnostics(records)),
         overhead_section(records, treated, control),
     ):
         if section:

@@ -189,15 +189,27 @@ def _paired_table(rows: list[dict[str, Any]], treated: str, control: str, quanti
 # ---- the top Hessian eigenvalue and Theorem 1's terms ----------------------------------------
 
 
-def hessian_section(records: list[RunRecord], treated: str = "tdmpc2_sam", control: str = "tdmpc2") -> str:
-    """lambda_max of the dynamics loss per task, split and method, from each run's
-    ``diagnostics.json``, with paired tests by seed; Theorem 1's computable terms beside
-    |V - V-hat| on the same episodes."""
+DIAGNOSTICS = "diagnostics.json"
+
+
+def kept_diagnostics(records: list[RunRecord]) -> list[str]:
+    """The names of the diagnoses of kept checkpoints (``diagnostics_<step>.json``) any run has,
+    in step order."""
+    names = {p.name for r in records for p in r.run_dir.glob("diagnostics_*.json")}
+    return sorted(names, key=lambda n: (len(n), n))
+
+
+def hessian_section(
+    records: list[RunRecord], treated: str = "tdmpc2_sam", control: str = "tdmpc2", name: str = DIAGNOSTICS
+) -> str:
+    """lambda_max of the dynamics loss per task, split and method, from each run's ``name``
+    (``diagnostics.json``, the last checkpoint's, or a kept one's), with paired tests by seed;
+    Theorem 1's computable terms beside |V - V-hat| on the same episodes."""
     found: dict[tuple[str, str, float], list[tuple[RunRecord, dict[str, Any]]]] = defaultdict(list)
     missing = old = 0
     unreadable: list[str] = []
     for r in records:
-        path = r.run_dir / "diagnostics.json"
+        path = r.run_dir / name
         if not path.exists():
             missing += 1
             continue
@@ -212,7 +224,8 @@ def hessian_section(records: list[RunRecord], treated: str = "tdmpc2_sam", contr
         found[(r.task, r.method, float(r.sam.get("rho") or 0.0))].append((r, d))
     torn = [f"\n{len(unreadable)} run(s) have an unreadable diagnostics.json and are left out:"] if unreadable else []
     torn += [f"- {u}" for u in unreadable]
-    lines = ["## Top Hessian eigenvalue of the dynamics loss", ""]
+    kept = f" at the kept checkpoint ({name})" if name != DIAGNOSTICS else ""
+    lines = [f"## Top Hessian eigenvalue of the dynamics loss{kept}", ""]
     if not found:
         lines.append(
             f"No run has comparable diagnostics: {old} run(s) have a diagnostics.json from before the named splits "
@@ -261,7 +274,7 @@ def hessian_section(records: list[RunRecord], treated: str = "tdmpc2_sam", contr
     lines += _open_loop_lines(found, splits, treated, control)
     lines += _theorem_lines(found, treated, control)
     if missing:
-        lines.append(f"\n{missing} run(s) have no diagnostics.json and are left out.")
+        lines.append(f"\n{missing} run(s) have no {name} and are left out.")
     if old:
         lines.append(
             f"\n{old} run(s) have a diagnostics.json from before the named splits and are left out: "
