@@ -83,6 +83,12 @@ BAD_VALUES = [
     (TDMPC2Config, {"simnorm_dim": 0}, "simnorm_dim must be >= 1"),
     (TDMPC2Config, {"divergence_guard": -1}, "divergence_guard must be >= 0"),
     (TDMPC2Config, {"keep_checkpoints": [5000, 0]}, r"keep_checkpoints must be steps >= 1 \(integers\), got \[0\]"),
+    (TDMPC2Config, {"final_eval_episodes": -1}, "final_eval_episodes must be >= 0"),
+    (
+        TDMPC2Config,
+        {"final_eval_episodes": 5, "steps": 10250, "eval_freq": 2000},
+        r"final_eval_episodes=5 needs an evaluation at the last step: steps \(10250\) a multiple of eval_freq \(2000\)",
+    ),
     (
         TDMPC2Config,
         {"task": "atari/Pong"},
