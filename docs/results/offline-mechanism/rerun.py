@@ -1,6 +1,6 @@
 """SAM at the paper's DMC radius beside a rerun of the same configuration, on walker-run.
 
-The 3,000-update runs (`runs/offline-walker-3000`, flatwm at 7fdc9c1, on an AMD EPYC with AVX2)
+The 3,000-update runs (`runs/offline-walker-3000`, flatwm at 58e770b, on an AMD EPYC with AVX-512)
 repeat the 1,500-update runs (`runs/offline`, flatwm at 0d2b4e6, on the earlier sessions' CPU)
 with the same configuration except the budget: the same data, initial weights and batches. The
 code between the two revisions computes the same update (the official-code oracle holds both),
