@@ -355,8 +355,8 @@ def test_the_first_official_update_in_float32(kernel: object, fused_calls: dict[
     bound = f32_bound(3 * 3 * cfg.horizon, 32)
     for key in ("consistency", "reward", "value"):
         want = infos[f"{key}_loss"]
-        assert abs(float(terms[key]) - want) <= bound * abs(want), key
-    assert abs(float(total) - infos["total_loss"]) <= bound * abs(infos["total_loss"])
+        assert abs(float(terms[key].detach()) - want) <= bound * abs(want), key
+    assert abs(float(total.detach()) - infos["total_loss"]) <= bound * abs(infos["total_loss"])
     total.backward()
     norm = torch.nn.utils.clip_grad_norm_(agent.model.parameters(), 20.0)
     assert abs(float(norm) - infos["grad_norm"]) <= bound * infos["grad_norm"]
