@@ -114,6 +114,12 @@ def test_seed_steps_shorter_than_an_episode_is_refused_before_any_file(tmp_path:
     assert not (tmp_path / "run").exists()
 
 
+def test_a_final_evaluation_that_cannot_fall_on_the_last_step_is_refused_before_any_file(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="final_eval_episodes=2: no evaluation falls on the last step"):
+        train(config(tmp_path / "run", final_eval_episodes=2, steps=130))
+    assert not (tmp_path / "run").exists()
+
+
 def test_ctrl_c_exits_130_and_keeps_the_last_checkpoint(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
 ) -> None:

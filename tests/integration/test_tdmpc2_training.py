@@ -12,6 +12,7 @@ import json
 import os
 import signal
 from collections.abc import Iterator
+from contextlib import nullcontext
 from pathlib import Path
 
 import pytest
@@ -101,7 +102,12 @@ def test_smoke_training_writes_every_file(tmp_path: Path, variant: dict, request
     if variant == {"sam.rho": 0.0}:
         run_dir = request.getfixturevalue("sam_off_run")
     else:
-        run_dir = train(config(tmp_path / "run", **variant))
+        # a task that may terminate can end its last episode early: the larger last evaluation is warned about
+        warned = (
+            pytest.warns(UserWarning, match="can end early") if variant.get("final_eval_episodes") else nullcontext()
+        )
+        with warned:
+            run_dir = train(config(tmp_path / "run", **variant))
     cfg = {**TINY, **variant}
     for name in ("config.json", "meta.json", "eval.csv", "train.csv", "value_error.csv", "checkpoint.pt"):
         assert (run_dir / name).exists(), name

@@ -116,7 +116,9 @@ def test_hessian_value_error_and_overhead(runs: Path, tmp_path: Path) -> None:
             kept["step"] = 500
             kept["splits"]["train"]["lambda_max"] /= 2
             (d / "diagnostics_500.json").write_text(json.dumps(kept))
-    assert kept_diagnostics(records) == ["diagnostics_500.json"]
+            (d / "diagnostics_1000.json").write_text(json.dumps(kept))
+            (d / "diagnostics_biased.json").write_text(json.dumps(kept))  # a study's own file, not a kept checkpoint's
+    assert kept_diagnostics(records) == ["diagnostics_500.json", "diagnostics_1000.json"]  # in step order
     text = hessian_section(records, name="diagnostics_500.json")
     assert text.startswith(
         "## Top Hessian eigenvalue of the dynamics loss at the kept checkpoint (diagnostics_500.json)"

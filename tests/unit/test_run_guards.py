@@ -86,11 +86,6 @@ BAD_VALUES = [
     (TDMPC2Config, {"final_eval_episodes": -1}, "final_eval_episodes must be >= 0"),
     (
         TDMPC2Config,
-        {"final_eval_episodes": 5, "steps": 10250, "eval_freq": 2000},
-        r"final_eval_episodes=5 needs an evaluation at the last step: steps \(10250\) a multiple of eval_freq \(2000\)",
-    ),
-    (
-        TDMPC2Config,
         {"task": "atari/Pong"},
         "agent=tdmpc2 trains on dmc/, gym/, humanoidbench/ tasks .*, got task=atari/Pong",
     ),
@@ -250,3 +245,30 @@ def test_an_io_error_in_a_log_append_is_one_line_and_keeps_every_complete_row(
         log.write({"step": 2, "a": 2.0})
     monkeypatch.undo()
     assert CSVLog(tmp_path / "train.csv").rows() == [{"step": "1", "a": "1.0"}]
+
+
+@pytest.mark.parametrize(
+    ("steps", "eval_freq", "episode", "falls"),
+    [
+        (10000, 2000, 500, True),  # the pilot's design
+        (500, 300, 500, True),  # the evaluation due at 300 waits for the boundary at 500, the last step
+        (1000, 400, 500, True),  # the one due at 800 waits for 1000
+        (10250, 2000, 500, False),  # the last step ends no episode
+        (600, 300, 500, False),  # the evaluation due at 600 would wait for 1000, past the end
+        (1000, 700, 250, False),  # the last one due (700) runs at 750, an episode before the end
+    ],
+)
+def test_final_eval_episodes_is_refused_where_no_evaluation_falls_on_the_last_step(
+    steps: int, eval_freq: int, episode: int, falls: bool
+) -> None:
+    from flatwm.train.loop import check_final_evaluation
+
+    cfg = build(TDMPC2Config, {"steps": steps, "eval_freq": eval_freq, "final_eval_episodes": 5})
+    if falls:
+        check_final_evaluation(cfg, episode, episodic=False)
+    else:
+        with pytest.raises(
+            ValueError, match=f"final_eval_episodes=5: no evaluation falls on the last step \\(steps={steps}"
+        ):
+            check_final_evaluation(cfg, episode, episodic=False)
+    check_final_evaluation(build(TDMPC2Config, {"steps": steps, "eval_freq": eval_freq}), episode, episodic=False)

@@ -83,3 +83,23 @@ def test_cli_dry_run_lists_runs_and_refuses_bad_specs(tmp_path: Path, capsys: py
     )
     assert main(["sweep", str(bad), "--dry-run"]) == 2
     assert "sam.mode must be one of" in capsys.readouterr().err
+
+
+def test_committed_sweeps_keep_their_run_ids_when_a_key_is_added() -> None:
+    """The studies' spec sweeps re-expand to the run directories they wrote (so they resume, and
+    skip what is done), though keys came into the config after them; a key set away from its
+    default gets an id of its own."""
+    from flatwm.experiments.spec import NEUTRAL_DEFAULTS
+
+    study = Path(__file__).parents[2] / "docs" / "results" / "offline-mechanism"
+    for spec, runs in (
+        ("spec-walker-3000.yaml", "offline-walker-3000"),
+        ("spec-tiny-radii.yaml", "offline-tiny-radii"),
+    ):
+        expanded = expand(load_spec(study / spec), study / "runs")
+        committed = {p.name for p in (study / "runs" / runs).rglob("seed*-*") if (p / "final.json").exists()}
+        assert {r.run_dir.name for r in expanded} == committed and len(committed) >= 12
+    assert NEUTRAL_DEFAULTS == {"final_eval_episodes": 0}
+    base = expand(SPEC, Path("runs"))[0]
+    changed = expand({**SPEC, "overrides": {**SPEC["overrides"], "final_eval_episodes": 3}}, Path("runs"))[0]
+    assert base.id != changed.id

@@ -161,11 +161,6 @@ class TDMPC2Config(RunConfig):
         )
         if self.model_size not in MODEL_SIZES:
             raise ConfigError(f"model_size must be one of {sorted(MODEL_SIZES)}, got {self.model_size!r}")
-        if self.final_eval_episodes and self.steps % self.eval_freq:
-            raise ConfigError(
-                f"final_eval_episodes={self.final_eval_episodes} needs an evaluation at the last step: steps "
-                f"({self.steps}) a multiple of eval_freq ({self.eval_freq}), or final_eval_episodes=0"
-            )
         for key in DIM_KEYS:
             if getattr(self, key) == -1:
                 setattr(self, key, MODEL_SIZES[self.model_size][key])

@@ -14,8 +14,9 @@
                                     # run of this spec (same --out) with a smaller budget
 
 A run's id is a hash of its resolved config (less the keys that do not change its result:
-where it writes, devices, threads, progress, resume), so the same run gets the same id
-whatever the spec's order, and a changed setting gets a new one.
+where it writes, devices, threads, progress, resume; and keys added since sweeps had run, while at
+their defaults: ``NEUTRAL_DEFAULTS``), so the same run gets the same id whatever the spec's order,
+and a changed setting gets a new one.
 
 With ``continues: <spec name>`` an offline spec raises another's budget without redoing it: a run
 not yet started begins as a copy of the run of that spec whose config is its own but for fewer
@@ -52,6 +53,10 @@ NOT_IN_ID = (
     "exp_name",
     "save_video",
 )
+# keys that came into the configs after sweeps had run, left out of a run's id while they hold
+# these defaults: a sweep started before a key existed keeps its run ids (and so resumes), and a
+# run that sets the key gets an id of its own
+NEUTRAL_DEFAULTS: dict[str, Any] = {"final_eval_episodes": 0}
 SPEC_KEYS = {"name", "command", "agent", "tasks", "seeds", "variants", "grid", "overrides", "continues"}
 # what a run of the spec is: online training (``flatwm train``) or the offline study (``flatwm offline``)
 SPEC_COMMANDS = ("train", "offline")
@@ -94,7 +99,11 @@ class Run:
 
 
 def run_id(cfg: Any) -> str:
-    resolved = {k: v for k, v in to_dict(cfg).items() if k not in NOT_IN_ID}
+    resolved = {
+        k: v
+        for k, v in to_dict(cfg).items()
+        if k not in NOT_IN_ID and not (k in NEUTRAL_DEFAULTS and v == NEUTRAL_DEFAULTS[k])
+    }
     return hashlib.sha256(json.dumps(resolved, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 

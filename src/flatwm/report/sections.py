@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
 from collections import defaultdict
 from collections.abc import Callable
 from importlib import resources
@@ -190,13 +191,14 @@ def _paired_table(rows: list[dict[str, Any]], treated: str, control: str, quanti
 
 
 DIAGNOSTICS = "diagnostics.json"
+KEPT = re.compile(r"diagnostics_(\d+)\.json")  # a kept checkpoint's (not, e.g., a study's diagnostics_biased.json)
 
 
 def kept_diagnostics(records: list[RunRecord]) -> list[str]:
     """The names of the diagnoses of kept checkpoints (``diagnostics_<step>.json``) any run has,
     in step order."""
-    names = {p.name for r in records for p in r.run_dir.glob("diagnostics_*.json")}
-    return sorted(names, key=lambda n: (len(n), n))
+    steps = {int(m[1]) for r in records for p in r.run_dir.glob("diagnostics_*.json") if (m := KEPT.fullmatch(p.name))}
+    return [f"diagnostics_{step}.json" for step in sorted(steps)]
 
 
 def hessian_section(
@@ -292,20 +294,21 @@ def _open_loop_lines(
     """The open-loop latent error at its longest horizon per split and arm (``flatwm diagnose``
     measures it for TD-MPC2), with the paired tests."""
 
+    horizons = {
+        len(loop["latent"])
+        for group in found.values()
+        for _, d in group
+        for split in splits
+        if (loop := d["splits"].get(split, {}).get("open_loop", {})).get("latent")
+    }
+    if not horizons:
+        return []
+    horizon = max(horizons)  # runs diagnosed with another --open-loop are left out, not compared at another k
+
     def last(d: dict[str, Any], split: str) -> float | None:
         loop = d["splits"].get(split, {}).get("open_loop", {})
-        return loop["latent"][-1] if loop.get("latent") else None
+        return loop["latent"][-1] if len(loop.get("latent", [])) == horizon else None
 
-    measured = [
-        (key, r, d, split)
-        for key, group in found.items()
-        for r, d in group
-        for split in splits
-        if last(d, split) is not None
-    ]
-    if not measured:
-        return []
-    horizon = len(next(d["splits"][split]["open_loop"]["latent"] for _, _, d, split in measured))
     lines = [
         "",
         f"### Open-loop latent error at k = {horizon}",

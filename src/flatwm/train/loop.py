@@ -18,6 +18,7 @@ import platform
 import subprocess
 import sys
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import metadata
@@ -353,6 +354,29 @@ def restore_loop(trainer: Any, state_cls: type) -> Any:
     return state_cls(**state["loop"])
 
 
+def check_final_evaluation(cfg: Any, episode_length: int, episodic: bool) -> None:
+    """``final_eval_episodes`` needs an evaluation on the last step. The loop evaluates at the first
+    episode boundary at or after each multiple of ``eval_freq`` and stops after step ``steps``, so
+    with episodes of ``episode_length`` steps one falls there only if ``steps`` ends an episode
+    and a multiple of ``eval_freq`` lies within that last episode."""
+    if not cfg.final_eval_episodes:
+        return
+    last_multiple = cfg.steps - cfg.steps % cfg.eval_freq
+    if cfg.steps % episode_length or last_multiple <= cfg.steps - episode_length:
+        raise ValueError(
+            f"final_eval_episodes={cfg.final_eval_episodes}: no evaluation falls on the last step (steps={cfg.steps}, "
+            f"eval_freq={cfg.eval_freq}, episodes of {episode_length} steps; the loop evaluates at the first episode "
+            "boundary at or after each multiple of eval_freq): make steps end an episode with a multiple of eval_freq "
+            "in that episode, or final_eval_episodes=0"
+        )
+    if episodic:
+        warnings.warn(
+            f"final_eval_episodes={cfg.final_eval_episodes}: {cfg.task}'s episodes can end early, so the last "
+            "evaluation may fall before the last step and take eval_episodes episodes",
+            stacklevel=2,
+        )
+
+
 class Trainer:
     def __init__(self, cfg: Any, env: Env, agent: Agent, run_dir: Path, device: torch.device) -> None:
         self.cfg, self.env, self.agent, self.run_dir, self.device = cfg, env, agent, run_dir, device
@@ -363,6 +387,7 @@ class Trainer:
                 f"seed_steps={self.seed_steps} is shorter than one episode of {cfg.task} ({self.episode_length} steps): "
                 "the replay buffer would be empty when learning starts; use seed_steps >= the episode length or -1"
             )
+        check_final_evaluation(cfg, self.episode_length, agent.episodic)
         # capacity min(buffer_size, steps) as official, but never less than one whole episode
         capacity = max(min(cfg.buffer_size, cfg.steps), self.episode_length + 1)
         self.buffer = EpisodeBuffer(capacity, cfg.horizon, cfg.batch_size)
