@@ -112,3 +112,17 @@ def test_the_online_reports_paired_tests_are_what_an_independent_recomputation_g
         [*script, "--sam-cost", "1.3", "--report", str(report)], capture_output=True, text=True, timeout=120
     )
     assert done.returncode == 1 and "radius 0: report 186.1, recomputed 176.1" in done.stderr
+
+
+def test_the_walker_run_re_measurement_tables_are_what_the_committed_runs_give() -> None:
+    pytest.importorskip("scipy.stats")
+    runs = ROOT / "docs" / "results" / "offline-mechanism" / "runs"
+    script = ROOT / "docs" / "results" / "kernel-fix" / "walker3000_tables.py"
+    done = subprocess.run(
+        [sys.executable, str(script), str(runs / "offline-walker-3000"), str(runs / "offline-walker-3000-7fdc9c1")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout == (ROOT / "docs" / "results" / "kernel-fix" / "walker-3000-tables.md").read_text()
