@@ -261,18 +261,14 @@ def hessian_section(
                 f"| {task} | {split} | {method} | {rho:g} | {len(diags)} | {_spread([d['lambda_max'] for d in diags])} | "
                 f"{per_batch} | {steps} | {ref or '—'} |"
             )
-    for split in splits:
-        values = {
-            key: {r.seed: d["splits"][split]["lambda_max"] for r, d in group if split in d["splits"]}
-            for key, group in found.items()
-        }
-        lines += _paired_table(
-            paired_rows(values, treated, control, lower_is_better=True),
-            treated,
-            control,
-            f"lambda_max on the {split} split",
-            "flatter",
-        )
+    lines += _paired_by_split(
+        found,
+        splits,
+        lambda d, split: d["splits"][split]["lambda_max"] if split in d["splits"] else None,
+        (treated, control),
+        "lambda_max on the {split} split",
+        "flatter",
+    )
     lines += _open_loop_lines(found, splits, treated, control)
     lines += _theorem_lines(found, treated, control)
     if missing:
@@ -329,17 +325,36 @@ def _open_loop_lines(
                 lines.append(
                     f"| {task} | {split} | {method} | {rho:g} | {len(values)} | {np.mean(values):.3g}{spread} |"
                 )
+    lines += _paired_by_split(
+        found,
+        splits,
+        last,
+        (treated, control),
+        f"the open-loop latent error at k = {horizon} on the {{split}} split",
+        "lower",
+    )
+    return lines
+
+
+def _paired_by_split(
+    found: dict[tuple[str, str, float], list[tuple[RunRecord, dict[str, Any]]]],
+    splits: list[str],
+    value: Callable[[dict[str, Any], str], float | None],
+    arms: tuple[str, str],
+    quantity: str,
+    better: str,
+) -> list[str]:
+    """Per split, ``value(diagnosis, split)`` (None: not measured there) of the treated arm against
+    the control, paired by seed (one-tailed: lower is ``better``); ``quantity`` names it, with
+    ``{split}`` for the split."""
+    treated, control = arms
+    lines = []
     for split in splits:
         values = {
-            key: {r.seed: v for r, d in group if (v := last(d, split)) is not None} for key, group in found.items()
+            key: {r.seed: v for r, d in group if (v := value(d, split)) is not None} for key, group in found.items()
         }
-        lines += _paired_table(
-            paired_rows({k: v for k, v in values.items() if v}, treated, control, lower_is_better=True),
-            treated,
-            control,
-            f"the open-loop latent error at k = {horizon} on the {split} split",
-            "lower",
-        )
+        rows = paired_rows(values, treated, control, lower_is_better=True)
+        lines += _paired_table(rows, treated, control, quantity.format(split=split), better)
     return lines
 
 
