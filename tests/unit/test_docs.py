@@ -126,3 +126,14 @@ def test_the_walker_run_re_measurement_tables_are_what_the_committed_runs_give()
     )
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout == (ROOT / "docs" / "results" / "kernel-fix" / "walker-3000-tables.md").read_text()
+
+
+def test_the_batch_size_tables_are_what_the_committed_runs_give() -> None:
+    pytest.importorskip("scipy.stats")
+    study = ROOT / "docs" / "results" / "offline-mechanism"
+    runs = [str(study / "runs" / "offline-walker-3000"), str(study / "runs" / "offline-batch-256")]
+    done = subprocess.run(
+        [sys.executable, str(study / "batch_size.py"), *runs], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout == (study / "batch-size.md").read_text()

@@ -28,7 +28,12 @@ from scipy import stats
 
 HERE = Path(__file__).parent
 README = HERE / "README.md"
-RUNS = {1500: HERE / "runs" / "offline", 3000: HERE / "runs" / "offline-walker-3000"}
+# (updates, batch size) -> the runs; the batch-256 cell's task is keyed "walker-run@256"
+RUNS = {
+    (1500, 64): HERE / "runs" / "offline",
+    (3000, 64): HERE / "runs" / "offline-walker-3000",
+    (3000, 256): HERE / "runs" / "offline-batch-256",
+}
 COLUMNS = (
     ("heldout_lambda_max", "lambda_max, held-out split"),
     ("heldout_consistency", "held-out consistency loss"),
@@ -46,14 +51,16 @@ Runs = dict[tuple[str, str, int], dict[float, dict[int, dict]]]
 
 def load() -> Runs:
     runs: Runs = defaultdict(lambda: defaultdict(dict))
-    for updates, root in RUNS.items():
+    for (updates, batch), root in RUNS.items():
         for final_path in sorted(root.rglob("final.json")):
             final = json.loads(final_path.read_text())
             assert int(final["updates"]) == updates, final_path
+            assert json.loads((final_path.parent / "config.json").read_text())["batch_size"] == batch, final_path
             lines = (final_path.parent / "offline.csv").read_text().splitlines()
             header = lines[0].split(",")
             rows = [dict(zip(header, line.split(","))) for line in lines[1:]]
-            key = (final["task"].split("/")[1], Path(final["dataset"]).stem, updates)
+            task = final["task"].split("/")[1] + ("" if batch == 64 else f"@{batch}")
+            key = (task, Path(final["dataset"]).stem, updates)
             runs[key][float(final["sam"]["rho"])][int(final["seed"])] = {"last": final["last"], "rows": rows}
     return runs
 
@@ -113,6 +120,12 @@ def lowest_update(task: str, dataset: str, updates: int, rho: float, seed: int) 
     return int(min(rows, key=lambda r: float(r["heldout_consistency"]))["update"])
 
 
+def every_seed(task: str, dataset: str, updates: int) -> str:
+    """Where radius 0's held-out loss was lowest, as '3000 (every seed)' when the seeds agree."""
+    at = {lowest_update(task, dataset, updates, 0.0, s) for s in (1, 2, 3)}
+    return f"{at.pop()} (every seed)" if len(at) == 1 else "/".join(map(str, sorted(at)))
+
+
 def rng(values: list[float], fmt: Callable[[float], str]) -> str:
     return f"{fmt(min(values))} to {fmt(max(values))}"
 
@@ -123,7 +136,7 @@ def magnitude_range(values: list[float]) -> str:
     return f"{a[0]:.1f}-{a[-1]:.1f}%"
 
 
-W, D, H = "walker-run", "dog-run", "humanoid-run"
+W, D, H, W256 = "walker-run", "dog-run", "humanoid-run", "walker-run@256"
 LAM, HC, LAT, GAP, VAL = (c for c, _ in COLUMNS)
 CELLS_1500 = [(t, d, 1500) for t in (W, D, H) for d in ("random", "planner")]
 
@@ -191,6 +204,27 @@ CLAIMS: list[Callable[[], str]] = [
     lambda: (
         f"(p = {comparison(D, 'planner', 1500, 0.1, 'early', 'p_two'):.2g}, BH "
         f"{comparison(D, 'planner', 1500, 0.1, 'early', 'p_two_bh'):.2g})"
+    ),
+    # the batch-256 cell against its batch-64 twin (walker-run random, 3,000 updates)
+    *(
+        (
+            lambda col=col, label=label: (
+                f"| {label}, 1.25e-3 / 1e-2 | {pct(rel(W, 'random', 3000, 1.25e-3, col))} / "
+                f"{pct(rel(W, 'random', 3000, 1e-2, col))} | {pct(rel(W256, 'random', 3000, 1.25e-3, col))} (p = "
+                f"{pg(p_two(W256, 'random', 3000, 1.25e-3, col))}) / {pct(rel(W256, 'random', 3000, 1e-2, col))} (p = "
+                f"{pg(p_two(W256, 'random', 3000, 1e-2, col))}) |"
+            )
+        )
+        for col, label in (
+            (LAM, "held-out lambda_max"),
+            (HC, "held-out consistency at equal updates"),
+            ("heldout_value_centred_mae", "value error, bias removed"),
+        )
+    ),
+    lambda: (
+        f"| radius 0: held-out loss lowest at update | {every_seed(W, 'random', 3000)} | "
+        + ", ".join(str(lowest_update(W256, "random", 3000, 0.0, s)) for s in (1, 2, 3))
+        + " (ends"
     ),
     # the radius-0 curves: where dog-run random's held-out loss was lowest
     lambda: (
