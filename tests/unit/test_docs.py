@@ -112,6 +112,20 @@ def test_the_online_reports_paired_tests_are_what_an_independent_recomputation_g
         [*script, "--sam-cost", "1.3", "--report", str(report)], capture_output=True, text=True, timeout=120
     )
     assert done.returncode == 1 and "radius 0: report 186.1, recomputed 176.1" in done.stderr
+    # seed 1 left out: the report given only seeds 2 and 3's runs, the check told the same
+    without = tmp_path / "without-seed-1"
+    assert (
+        main(["report", *map(str, sorted(runs.glob("*/*/*/seed[23]-*"))), "--out", str(without), "--sam-cost", "1.3"])
+        == 0
+    )
+    done = subprocess.run(
+        [*script, "--sam-cost", "1.3", "--seeds", "2,3", "--report", str(without / "report.md")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "6 tests checked" in done.stdout and "0 mismatches" in done.stdout
 
 
 def test_the_walker_run_re_measurement_tables_are_what_the_committed_runs_give() -> None:

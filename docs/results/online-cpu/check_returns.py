@@ -11,6 +11,10 @@ every test.
 
     python docs/results/online-cpu/check_returns.py RUNS --sam-cost C                  # the table
     python docs/results/online-cpu/check_returns.py RUNS --sam-cost C --report REPORT.md   # and check it
+    python docs/results/online-cpu/check_returns.py RUNS --sam-cost C --seeds 2,3,4,5      # seed 1 left out
+
+``--seeds`` keeps only those seeds (the study's tests without seed 1, whose baseline runs chose the
+tasks; check them against ``flatwm report`` given only those seeds' run directories).
 
 ``--sam-cost`` must be the one the report was made with (``flatwm report --sam-cost``). Exit 1,
 naming each difference, where the report's table disagrees beyond its printed rounding.
@@ -33,11 +37,13 @@ from scipy import stats
 METRICS = ("final", "auc", "final_equal_compute")
 
 
-def load(root: Path) -> dict[str, dict[float, dict[int, dict[int, float]]]]:
-    """task -> rho -> seed -> {step: evaluation return}."""
+def load(root: Path, seeds: set[int] | None = None) -> dict[str, dict[float, dict[int, dict[int, float]]]]:
+    """task -> rho -> seed -> {step: evaluation return}, of ``seeds`` (all where None)."""
     runs: dict[str, dict[float, dict[int, dict[int, float]]]] = defaultdict(lambda: defaultdict(dict))
     for path in sorted(root.rglob("eval.csv")):
         config = json.loads((path.parent / "config.json").read_text())
+        if seeds is not None and int(config["seed"]) not in seeds:
+            continue
         with path.open() as f:
             evals = {int(r["step"]): float(r["episode_reward"]) for r in csv.DictReader(f)}
         runs[config["task"]][float(config["sam"]["rho"])][int(config["seed"])] = evals
@@ -62,9 +68,9 @@ def bh(p: list[float]) -> list[float]:
     return out.tolist()
 
 
-def tests(root: Path, cost: float) -> list[dict]:
+def tests(root: Path, cost: float, seeds: set[int] | None = None) -> list[dict]:
     rows = []
-    for task, arms in sorted(load(root).items()):
+    for task, arms in sorted(load(root, seeds).items()):
         steps = sorted(set.intersection(*(set(e) for seeds in arms.values() for e in seeds.values())))
         if 0.0 not in arms or not steps:
             continue
@@ -146,10 +152,15 @@ def main() -> int:
     parser.add_argument("runs", type=Path, help="the sweep's folder of runs")
     parser.add_argument("--sam-cost", type=float, required=True, help="the report's --sam-cost")
     parser.add_argument("--report", type=Path, help="a report.md to check against the recomputation")
+    parser.add_argument("--seeds", default="", help="comma-separated seeds to keep (default: every seed)")
     args = parser.parse_args()
+    try:
+        seeds = {int(s) for s in args.seeds.split(",")} if args.seeds else None
+    except ValueError:
+        parser.error(f"--seeds {args.seeds!r}: expected comma-separated integers, e.g. 2,3,4,5")
     if not args.sam_cost > 0:
         parser.error(f"--sam-cost {args.sam_cost}: expected a cost > 0 (one SAM step in plain ones)")
-    rows = tests(args.runs, args.sam_cost)
+    rows = tests(args.runs, args.sam_cost, seeds)
     if not rows:
         print(f"{args.runs}: no task with a SAM arm beside radius 0", file=sys.stderr)
         return 1
