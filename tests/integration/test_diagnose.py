@@ -55,6 +55,8 @@ def test_diagnose_measures_named_splits_and_theorem_1_terms(tmp_path: Path) -> N
         loop = split["open_loop"]
         assert len(loop["latent"]) == len(loop["reward"]) == 16 and 0 < loop["windows"] <= 1024
         assert all(e > 0 for e in loop["latent"])
+        # R1 of the split's loss at radius 0 and at the radii asked for (not the run's own 2.5e-5)
+        assert set(split["r1"]) == {"0", "0.05"} and split["r1"]["0.05"] >= split["r1"]["0"] > 0
     # the common dataset: collected once, stated behaviour and seed, the same for every run
     data = torch.load(common / "dmc-cartpole-swingup.pt", weights_only=False)
     assert data["seed"] == 0 and data["behaviour"].startswith("uniform random") and len(data["episodes"]) == 2

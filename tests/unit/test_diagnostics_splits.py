@@ -12,6 +12,7 @@ from torch import Tensor, nn
 from torch.func import functional_call
 
 from flatwm.diagnostics.run import split_curvature
+from flatwm.diagnostics.sharpness import first_order_sharpness
 from flatwm.diagnostics.splits import Split, exposure, train_split
 
 
@@ -132,3 +133,40 @@ def test_lambda_max_is_that_of_the_splits_whole_weighted_loss() -> None:
     assert out["per_batch_lambda_max"] == pytest.approx(per_batch, rel=1e-6)
     # the mean of per-batch maxima is not the split's lambda_max (it is biased upwards)
     assert out["per_batch_spread"]["mean"] > 1.05 * out["lambda_max"]
+
+
+def test_r1_is_that_of_the_splits_whole_weighted_loss() -> None:
+    """R1 per split against the same ascent on an independently built weighted loss (a functional
+    call over a flat parameter vector), and radius 0's ||grad||^2 against torch.func's gradient."""
+    agent = Regression()
+    g = torch.Generator().manual_seed(4)
+    batches = [
+        {
+            "x": torch.randn(n, 3, generator=g, dtype=torch.float64),
+            "y": torch.randn(n, 2, generator=g, dtype=torch.float64),
+        }
+        for n in (16, 9, 4)
+    ]
+    weights = [16.0, 9.0 * 3, 4.0 * 0.5]
+    split = Split("test", "three batches", batches, weights)
+    out = split_curvature(agent, split, k=1, max_iter=40, seed=0, slq=False, radii=(0.1, 1e-2, 0.1))
+    assert sorted(out["r1"]) == ["0", "0.01", "0.1"]
+    shares = [w / sum(weights) for w in weights]
+    names = [k for k, _ in agent.model.named_parameters()]
+    shapes = [p.shape for p in agent.model.parameters()]
+
+    def f(w: Tensor) -> Tensor:
+        params = {k: part.view(s) for k, part, s in zip(names, torch.split(w, [math.prod(s) for s in shapes]), shapes)}
+        return sum(
+            c * ((functional_call(agent.model, params, (b["x"],)) - b["y"]) ** 2).mean()
+            for c, b in zip(shares, batches)
+        )
+
+    flat = torch.cat([p.detach().reshape(-1) for p in agent.model.parameters()])
+    assert out["r1"]["0"] == pytest.approx(float((torch.func.grad(f)(flat) ** 2).sum()), rel=1e-10)
+    w = flat.clone().requires_grad_(True)
+    for rho in (1e-2, 0.1):
+        independent = first_order_sharpness(lambda: f(w), [w], rho, seed=0)
+        assert out["r1"][f"{rho:g}"] == pytest.approx(independent, rel=1e-8)
+        assert out["r1"][f"{rho:g}"] >= out["r1"]["0"]
+    assert out["r1"]["0.1"] >= out["r1"]["0.01"]

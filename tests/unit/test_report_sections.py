@@ -48,6 +48,7 @@ def run(
             "lambda_max": lam,
             "per_batch_spread": {"mean": 2 * lam, "std": 1.0, "min": lam, "max": 3 * lam},
             "open_loop": {"windows": 8, "latent": [lam / 1e4, lam / 1e3], "reward": [0.1, 0.2]},
+            "r1": {"0": lam / 1e5, "0.01": lam / 1e4, **({"0.1": 1.0} if seed == 1 else {})},
         }
         terms = {
             "name": "the bound's computable part (Omega omitted)",
@@ -106,6 +107,13 @@ def test_hessian_value_error_and_overhead(runs: Path, tmp_path: Path) -> None:
     assert f"| dmc/humanoid-run | train | tdmpc2 | 0 | 2 | 0.143 ± {sem([0.142, 0.144]):.2g} |" in text
     t, p = paired_t_test([0.142, 0.144], [0.091, 0.094])
     assert f"| dmc/humanoid-run | 0.001 | -0.0505 | {t:.2f} | {p:.3f} | 2 |" in text
+    # R1 of the split's loss at the radii every diagnosis has (0.1 only seed 1's: left out)
+    assert "| task | split | method | rho | runs | R1 at r=0 (mean ± SEM) | R1 at r=0.01 (mean ± SEM) |" in text
+    assert f"| dmc/humanoid-run | train | tdmpc2 | 0 | 2 | 0.00143 ± {sem([0.00142, 0.00144]):.2g} | 0.0143 ± " in text
+    t, p = paired_t_test([0.0142, 0.0144], [0.0091, 0.0094])
+    assert "R1 at r = 0.01 on the train split, tdmpc2_sam against tdmpc2, paired by seed" in text
+    assert f"| dmc/humanoid-run | 0.001 | -0.00505 | {t:.2f} | {p:.3f} | 2 |" in text
+    assert "r=0.1" not in text
     terms = "| 0.143 | 1.43 | 14.3 | 500 | 0.169 | 14.3 ± 0.1 |"
     assert "| dmc/humanoid-run | tdmpc2 | 0 | 2 " + terms in text  # Theorem 1's terms, means over the two runs
     assert "abs(V - V-hat) on the diagnosed episodes, tdmpc2_sam against tdmpc2" in text

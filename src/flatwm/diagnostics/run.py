@@ -8,6 +8,8 @@ splits of whole windows (``flatwm.diagnostics.splits``: ``train``, what the run 
   paper's Table 8: TD-MPC2's consistency loss, *not* multiplied by ``consistency_coef``;
   TWISTER's dynamics KL on the TSSM), by Hessian-vector products of the loss over all of the
   split's batches, and beside it the spread of the own lambda_max of some of its batches;
+* R1 of the split's loss (the paper's first-order sharpness, ``max_{||e|| <= rho} ||grad L(w + e)||^2``)
+  at radius 0 and at each radius asked for, the same radii for every run so that arms compare;
 * optionally its eigenvalue density by stochastic Lanczos quadrature (with a plot);
 * (TD-MPC2) the open-loop latent and reward errors for ``k = 1..K`` on fixed windows of the split's
   episodes, spread evenly over every start, each window counted once
@@ -91,10 +93,18 @@ def _loss_description(agent_name: str, cfg: Any) -> str:
 
 
 def split_curvature(
-    agent: Any, split: Split, k: int, max_iter: int, seed: int, slq: bool, spread_batches: int = 8
+    agent: Any,
+    split: Split,
+    k: int,
+    max_iter: int,
+    seed: int,
+    slq: bool,
+    spread_batches: int = 8,
+    radii: tuple[float, ...] = (),
 ) -> dict[str, Any]:
-    """lambda_max (top ``k``) of the split's weighted loss, the loss, and the own lambda_max of
-    ``spread_batches`` of its batches, evenly spaced over it (all of them if it has fewer)."""
+    """lambda_max (top ``k``) of the split's weighted loss, the loss, the own lambda_max of
+    ``spread_batches`` of its batches, evenly spaced over it (all of them if it has fewer), and R1
+    of the split's loss at radius 0 (``||grad||^2``) and at each of ``radii``."""
     parts = [agent.dynamics_loss(b) for b in split.batches]
     params = param_list(parts[0][1])
     total = sum(split.weights)
@@ -109,6 +119,12 @@ def split_curvature(
     per_batch = [hessian_top_eigenvalues(parts[i][0], params, k=1, max_iter=max_iter, seed=seed)[0] for i in chosen]
     with torch.no_grad():
         value = float(loss())
+    # R1 at the radii asked for, the same for every run (a run's own training radius is not
+    # comparable across arms; Theorem 1's terms below carry it)
+    r1 = {"0": squared_gradient_norm(loss, params)}
+    r1.update(
+        {f"{rho:g}": first_order_sharpness(loss, params, rho, seed=seed) for rho in sorted(set(radii)) if rho > 0}
+    )
     out: dict[str, Any] = {
         "definition": split.definition,
         **split.info,
@@ -125,6 +141,7 @@ def split_curvature(
             "min": float(np.min(per_batch)),
             "max": float(np.max(per_batch)),
         },
+        "r1": r1,
     }
     if slq:
         nodes, weights = hessian_spectrum_slq(loss, params, steps=min(max_iter, 80), probes=2, seed=seed)
@@ -274,7 +291,7 @@ def diagnose_run(
                     raise ValueError(f"the common split is defined for episode replays (TD-MPC2), not {saved['agent']}")
                 split = common_split(data, cfg.horizon, cfg.batch_size, path)
                 episodes = data["episodes"]
-            result["splits"][name] = split_curvature(agent, split, k, max_iter, seed, slq, spread_batches)
+            result["splits"][name] = split_curvature(agent, split, k, max_iter, seed, slq, spread_batches, radii)
             if open_loop and episodes:
                 result["splits"][name]["open_loop"] = open_loop_errors(agent, episodes, open_loop, open_loop_windows)
             if slq:

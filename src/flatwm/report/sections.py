@@ -270,6 +270,7 @@ def hessian_section(
         "flatter",
     )
     lines += _open_loop_lines(found, splits, treated, control)
+    lines += _r1_lines(found, splits, treated, control)
     lines += _theorem_lines(found, treated, control)
     if missing:
         lines.append(f"\n{missing} run(s) have no {name} and are left out.")
@@ -333,6 +334,57 @@ def _open_loop_lines(
         f"the open-loop latent error at k = {horizon} on the {{split}} split",
         "lower",
     )
+    return lines
+
+
+def _r1_lines(
+    found: dict[tuple[str, str, float], list[tuple[RunRecord, dict[str, Any]]]],
+    splits: list[str],
+    treated: str,
+    control: str,
+) -> list[str]:
+    """R1 of each split's loss at the radii every diagnosis measured (``flatwm diagnose --rho``;
+    radius 0 is ``||grad||^2``), per split and arm, with the paired tests at each radius."""
+    measured = [
+        set(d["splits"][s]["r1"])
+        for g in found.values()
+        for _, d in g
+        for s in splits
+        if "r1" in d["splits"].get(s, {})
+    ]
+    radii = sorted(set.intersection(*measured), key=float) if measured else []
+    if not radii:
+        return []
+    lines = [
+        "",
+        "### First-order sharpness R1 of the split's loss",
+        "",
+        "R1 at radius r: the largest ||grad L(w + e)||^2 that 20 steps of projected ascent find on the ball "
+        "||e|| <= r (a lower bound of the maximum; at r = 0 the squared gradient norm), L the split's whole loss, "
+        "at the radii every diagnosis measured (`flatwm diagnose --rho`), the same for every arm.",
+        "",
+        "| task | split | method | rho | runs | " + " | ".join(f"R1 at r={r} (mean ± SEM)" for r in radii) + " |",
+        "|---|---|---|---|---|" + "---|" * len(radii),
+    ]
+    for split in splits:
+        for (task, method, rho), group in sorted(found.items()):
+            r1s = [d["splits"][split]["r1"] for _, d in group if "r1" in d["splits"].get(split, {})]
+            if not r1s:
+                continue
+            cells = []
+            for r in radii:
+                values = [x[r] for x in r1s]
+                cells.append(f"{np.mean(values):.3g}" + (f" ± {sem(values):.2g}" if len(values) > 1 else " (one seed)"))
+            lines.append(f"| {task} | {split} | {method} | {rho:g} | {len(r1s)} | " + " | ".join(cells) + " |")
+    for r in radii:
+        lines += _paired_by_split(
+            found,
+            splits,
+            lambda d, split, r=r: d["splits"].get(split, {}).get("r1", {}).get(r),
+            (treated, control),
+            f"R1 at r = {r} on the {{split}} split",
+            "flatter",
+        )
     return lines
 
 
