@@ -4,6 +4,7 @@ of a split's whole loss against the full Hessian of that loss."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
@@ -149,7 +150,9 @@ def test_r1_is_that_of_the_splits_whole_weighted_loss() -> None:
     ]
     weights = [16.0, 9.0 * 3, 4.0 * 0.5]
     split = Split("test", "three batches", batches, weights)
+    before = [p.detach().clone() for p in agent.model.parameters()]
     out = split_curvature(agent, split, k=1, max_iter=40, seed=0, slq=False, radii=(0.1, 1e-2, 0.1))
+    assert all(torch.equal(a, b) for a, b in zip(before, agent.model.parameters()))  # restored bit for bit
     assert sorted(out["r1"]) == ["0", "0.01", "0.1"]
     shares = [w / sum(weights) for w in weights]
     names = [k for k, _ in agent.model.named_parameters()]
@@ -170,3 +173,11 @@ def test_r1_is_that_of_the_splits_whole_weighted_loss() -> None:
         assert out["r1"][f"{rho:g}"] == pytest.approx(independent, rel=1e-8)
         assert out["r1"][f"{rho:g}"] >= out["r1"]["0"]
     assert out["r1"]["0.1"] >= out["r1"]["0.01"]
+
+
+@pytest.mark.parametrize("bad", [-1e-3, float("nan"), float("inf")])
+def test_a_bad_r1_radius_is_refused_before_any_work(tmp_path: Path, bad: float) -> None:
+    from flatwm.diagnostics.run import diagnose_run
+
+    with pytest.raises(ValueError, match=r"R1 radii must be finite and >= 0, got \["):
+        diagnose_run(tmp_path, radii=(1e-2, bad))  # no checkpoint there: the radii are checked first

@@ -113,7 +113,15 @@ def test_hessian_value_error_and_overhead(runs: Path, tmp_path: Path) -> None:
     t, p = paired_t_test([0.0142, 0.0144], [0.0091, 0.0094])
     assert "R1 at r = 0.01 on the train split, tdmpc2_sam against tdmpc2, paired by seed" in text
     assert f"| dmc/humanoid-run | 0.001 | -0.00505 | {t:.2f} | {p:.3f} | 2 |" in text
-    assert "r=0.1" not in text
+    assert "r=0.1" not in text and "Radii some diagnoses lack, left out: 0.1." in text
+    # a diagnosis from before R1 was measured is left out of the R1 table, and the table says so
+    old = next(d for d in runs.iterdir() if (d / "diagnostics.json").exists())
+    diagnosis = json.loads((old / "diagnostics.json").read_text())
+    saved = diagnosis["splits"]["train"].pop("r1")
+    (old / "diagnostics.json").write_text(json.dumps(diagnosis))
+    assert "1 diagnosis(es) without R1 (from before it was measured)" in hessian_section(records)
+    diagnosis["splits"]["train"]["r1"] = saved
+    (old / "diagnostics.json").write_text(json.dumps(diagnosis))
     terms = "| 0.143 | 1.43 | 14.3 | 500 | 0.169 | 14.3 ± 0.1 |"
     assert "| dmc/humanoid-run | tdmpc2 | 0 | 2 " + terms in text  # Theorem 1's terms, means over the two runs
     assert "abs(V - V-hat) on the diagnosed episodes, tdmpc2_sam against tdmpc2" in text

@@ -79,7 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         action="append",
         default=[],
-        help="a further radius for R1 (repeatable); the run's own always",
+        help="a radius for R1 (repeatable): each split's R1 at radius 0 and at these, the same for every run; "
+        "Theorem 1's terms also at the run's own training radius",
     )
     diagnose.add_argument(
         "--theorem-episodes", type=int, default=1, help="fresh greedy episodes for Theorem 1's terms (0: none)"

@@ -234,6 +234,9 @@ def diagnose_run(
     is the folder of the common datasets (one file per task, collected there with
     ``common_episodes`` and ``common_seed`` when missing); ``open_loop`` the longest open-loop
     horizon K measured on ``open_loop_windows`` windows (0: none)."""
+    bad_radii = [r for r in radii if not (isinstance(r, (int, float)) and math.isfinite(r) and r >= 0)]
+    if bad_radii:
+        raise ValueError(f"R1 radii must be finite and >= 0, got {bad_radii}")
     bad = [s for s in splits if s not in SPLITS]
     if bad or not splits:
         raise ValueError(f"splits must be some of {list(SPLITS)}, got {list(splits)}")

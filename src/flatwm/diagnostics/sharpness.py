@@ -79,10 +79,13 @@ def first_order_sharpness(
         _, grads = gradient(loss_fn, ps, create_graph=True)
         with torch.enable_grad():
             squared = sum((g * g).sum() for g in grads)
+            # the value summed in float64, as squared_gradient_norm sums radius 0's, so that the two
+            # differ only by the backward passes' own rounding
+            value = float(sum((g.detach().double() ** 2).sum() for g in grads))
             if not squared.requires_grad:  # loss linear in params: constant gradient norm
-                return float(squared), [torch.zeros_like(p) for p in ps]
+                return value, [torch.zeros_like(p) for p in ps]
             ascent = torch.autograd.grad(squared, ps, allow_unused=True)
-        return float(squared.detach()), [torch.zeros_like(p) if a is None else a for p, a in zip(ps, ascent)]
+        return value, [torch.zeros_like(p) if a is None else a for p, a in zip(ps, ascent)]
 
     return _maximise_on_ball(objective, ps, rho, steps, restarts, seed)
 

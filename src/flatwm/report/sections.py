@@ -355,13 +355,19 @@ def _r1_lines(
     radii = sorted(set.intersection(*measured), key=float) if measured else []
     if not radii:
         return []
+    dropped = sorted(set.union(*measured) - set(radii), key=float)
+    without = sum(1 for g in found.values() for _, d in g if not any("r1" in x for x in d["splits"].values()))
+    notes = [f"{without} diagnosis(es) without R1 (from before it was measured) are left out of this table."] * bool(
+        without
+    ) + [f"Radii some diagnoses lack, left out: {', '.join(dropped)}."] * bool(dropped)
     lines = [
         "",
         "### First-order sharpness R1 of the split's loss",
         "",
         "R1 at radius r: the largest ||grad L(w + e)||^2 that 20 steps of projected ascent find on the ball "
         "||e|| <= r (a lower bound of the maximum; at r = 0 the squared gradient norm), L the split's whole loss, "
-        "at the radii every diagnosis measured (`flatwm diagnose --rho`), the same for every arm.",
+        "at the radii every diagnosis measured (`flatwm diagnose --rho`), the same for every arm."
+        + "".join(f" {n}" for n in notes),
         "",
         "| task | split | method | rho | runs | " + " | ".join(f"R1 at r={r} (mean ± SEM)" for r in radii) + " |",
         "|---|---|---|---|---|" + "---|" * len(radii),
