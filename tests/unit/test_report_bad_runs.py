@@ -95,6 +95,10 @@ def test_diagnose_goes_on_past_an_unreadable_checkpoint(tmp_path: Path, capsys: 
         assert f"warning: skipped {path.parent}: unreadable checkpoint {path}: " in err
         assert path.exists()
     assert "none of the 2 runs could be diagnosed" in err and "Traceback" not in err
+    # a bad radius is one line before any run is touched
+    assert main(["diagnose", str(tmp_path), "--rho", "1e-2", "--rho", "-0.1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--rho -0.1: expected a finite radius >= 0" in err
 
 
 def test_a_log_torn_by_a_kill_is_read_up_to_its_last_whole_row(tmp_path: Path) -> None:

@@ -62,6 +62,11 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
         raise ConfigError(
             f"--checkpoint {args.checkpoint!r}: expected a file name in the run directory, like checkpoint_5000.pt"
         )
+    bad = [r for r in args.rho if not (math.isfinite(r) and r >= 0)]
+    if bad:
+        raise ConfigError(
+            f"--rho {bad[0]!r}: expected a finite radius >= 0 (R1 is measured at radius 0 and at each --rho)"
+        )
     runs = find_runs(Path(args.path), args.checkpoint)
     splits = tuple(s for s in args.splits.split(",") if s)
     common = None
