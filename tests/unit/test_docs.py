@@ -151,3 +151,14 @@ def test_the_batch_size_tables_are_what_the_committed_runs_give() -> None:
     )
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout == (study / "batch-size.md").read_text()
+
+
+def test_the_online_pilots_table_is_what_its_committed_runs_give() -> None:
+    pytest.importorskip("torch")
+    study = ROOT / "docs" / "results" / "online-cpu"
+    script = [sys.executable, str(study / "pilot.py"), str(study / "runs" / "online-cpu")]
+    done = subprocess.run(
+        [*script, "--random", str(study / "random-policy.csv")], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout == (study / "pilot.md").read_text()

@@ -2,7 +2,10 @@
 against it (the study keeps tasks whose final return is at least 3x the random policy's), and what
 each part of a run cost in wall time, to plan the study from.
 
-    python docs/results/online-cpu/pilot.py RUNS/online-cpu --random RUNS/random-policy > docs/results/online-cpu/pilot.md
+    python docs/results/online-cpu/pilot.py RUNS/online-cpu --random RUNS/random-policy \
+        --save-random docs/results/online-cpu/random-policy.csv > docs/results/online-cpu/pilot.md
+    python docs/results/online-cpu/pilot.py docs/results/online-cpu/runs/online-cpu \
+        --random docs/results/online-cpu/random-policy.csv          # the same table from the committed files
 
 Costs, from the run's own logs (``train.csv`` per episode, ``eval.csv`` per evaluation; each row's
 ``elapsed_time`` is the run's wall time when it was written, evaluations included):
@@ -32,21 +35,27 @@ def table_rows(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
-def random_returns(root: Path, task: str) -> list[float]:
-    dataset = torch.load(root / task.replace("/", "-") / "random.pt", weights_only=False)
+def random_returns(source: Path, task: str) -> list[float]:
+    """The random policy's episode returns on ``task``: from ``flatwm collect``'s data_dir (its
+    ``<task>/random.pt``), or from a CSV of task, episode, return (``--save-random``'s)."""
+    if source.suffix == ".csv":
+        return [float(r["return"]) for r in table_rows(source) if r["task"] == task]
+    dataset = torch.load(source / task.replace("/", "-") / "random.pt", weights_only=False)
     return [float(e["reward"][1:].sum()) for e in dataset["episodes"]]
 
 
 def pilot(run: Path, random_root: Path) -> dict:
     cfg = json.loads((run / "config.json").read_text())
     evals, train = table_rows(run / "eval.csv"), table_rows(run / "train.csv")
-    seed_steps, steps = int(cfg["seed_steps"]), int(cfg["steps"])
+    steps = int(cfg["steps"])
     at = {int(r["step"]): float(r["elapsed_time"]) for r in train}
+    length = min(at)  # the first episode's end: the episode length in steps
+    # seed_steps -1 is the official default, max(1000, 5 episodes) (flatwm.train.loop.seed_steps)
+    seed_steps = int(cfg["seed_steps"]) if int(cfg["seed_steps"]) >= 0 else max(1000, 5 * length)
 
     def evaluating(lo: int, hi: int) -> float:  # evaluations at steps in (lo, hi]
         return sum(float(r["eval_seconds"]) for r in evals if lo < int(r["step"]) <= hi)
 
-    length = min(at)  # the first episode's end: the episode length in steps
     boundary = max(s for s in at if s <= seed_steps)  # the last episode of random actions
     burst = min(s for s in at if s > seed_steps)  # the episode that holds the pretraining burst
     online = (at[max(at)] - at[burst] - evaluating(burst, max(at))) / (max(at) - burst)
@@ -92,7 +101,7 @@ def markdown(rows: list[dict]) -> str:
     for r in rows:
         per = r["eval_seconds"] / r["eval_episodes"] if r["eval_episodes"] else float("nan")
         out.append(
-            f"| {r['task']} | {r['total_s'] / 60:.0f} min | {r['seeding_s'] / 60:.1f} min | "
+            f"| {r['task']} | {r['total_s'] / 60:.0f} min | {r['seeding_s']:.1f} s | "
             f"{r['pretraining_s'] / 60:.1f} min | {r['online_step_s']:.2f} s | {r['eval_seconds'] / 60:.1f} min "
             f"({per:.0f} s) | {r['revision']} |"
         )
@@ -102,7 +111,12 @@ def markdown(rows: list[dict]) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", type=Path, help="the pilot sweep's folder (RUNS/online-cpu)")
-    parser.add_argument("--random", type=Path, help="flatwm collect's data_dir of the random policy's episodes")
+    parser.add_argument(
+        "--random",
+        type=Path,
+        help="flatwm collect's data_dir of the random policy's episodes, or a CSV of their returns",
+    )
+    parser.add_argument("--save-random", type=Path, help="write the random policy's returns to this CSV too")
     args = parser.parse_args()
     runs = sorted(p.parent for p in args.runs.rglob("eval.csv") if (p.parent / "train.csv").exists())
     configs = {r: json.loads((r / "config.json").read_text()) for r in runs}
@@ -112,7 +126,14 @@ def main() -> int:
     if not complete:
         print(f"{args.runs}: no radius-0 run with eval.csv and train.csv", file=sys.stderr)
         return 1
-    print(markdown([pilot(r, args.random) for r in complete]), end="")
+    rows = [pilot(r, args.random) for r in complete]
+    if args.save_random and args.random:
+        with args.save_random.open("w", newline="") as f:
+            out = csv.writer(f, lineterminator="\n")
+            out.writerow(["task", "episode", "return"])
+            for task in sorted({r["task"] for r in rows}):
+                out.writerows([task, i, repr(g)] for i, g in enumerate(random_returns(args.random, task)))
+    print(markdown(rows), end="")
     return 0
 
 

@@ -1,0 +1,20 @@
+# Issue 29, "add 1.25e-3 if the budget allows": the fourth arm, radius 1.25e-3 (the paper's
+# HumanoidBench radius), on spec.yaml's tasks, seeds and settings. It runs after spec.yaml's 30 runs
+# and pairs with their radius-0 runs (same sweep name, so the same folder):
+#   flatwm sweep docs/results/online-cpu/spec-extra.yaml --out <runs> --workers 2 --threads 1
+name: online-cpu
+agent: tdmpc2
+tasks: [dmc/walker-walk, dmc/cheetah-run]
+seeds: [1, 2, 3, 4, 5]
+variants:
+  - {name: tdmpc2_sam_1.25e-3, overrides: {sam.rho: 1.25e-3, sam.target: dynamics, sam.mode: term}}
+overrides:
+  model_size: 1
+  steps: 10000
+  eval_freq: 2000
+  eval_first: false
+  eval_episodes: 3
+  final_eval_episodes: 5
+  checkpoint_freq: 1000
+  keep_checkpoints: [5000]
+  progress: false
