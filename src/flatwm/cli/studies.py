@@ -56,13 +56,13 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_diagnose(args: argparse.Namespace) -> int:
-    from flatwm.diagnostics.run import SPLITS, diagnose_run, find_runs, output_name
+    from flatwm.diagnostics.run import SPLITS, diagnose_run, find_runs, invalid_radii, output_name
 
     if Path(args.checkpoint).name != args.checkpoint or not args.checkpoint.endswith(".pt"):
         raise ConfigError(
             f"--checkpoint {args.checkpoint!r}: expected a file name in the run directory, like checkpoint_5000.pt"
         )
-    bad = [r for r in args.rho if not (math.isfinite(r) and r >= 0)]
+    bad = invalid_radii(args.rho)
     if bad:
         raise ConfigError(
             f"--rho {bad[0]!r}: expected a finite radius >= 0 (R1 is measured at radius 0 and at each --rho)"

@@ -41,7 +41,7 @@ from flatwm.diagnostics._params import param_list
 from flatwm.diagnostics.density import density, hessian_spectrum_slq
 from flatwm.diagnostics.heldout import fixed_windows, rollout_errors
 from flatwm.diagnostics.hessian import hessian_top_eigen, hessian_top_eigenvalues
-from flatwm.diagnostics.sharpness import first_order_sharpness, squared_gradient_norm
+from flatwm.diagnostics.sharpness import r1_by_radius
 from flatwm.diagnostics.splits import (
     Split,
     collect_common,
@@ -61,6 +61,11 @@ from flatwm.train.seeding import set_seed
 OUTPUT = "diagnostics.json"
 SPLITS = ("train", "common")
 COMPUTABLE_PART = "the bound's computable part (Omega omitted)"
+
+
+def invalid_radii(radii: tuple[float, ...] | list[float]) -> list[float]:
+    """The radii R1 cannot be measured at: any that is not a finite number >= 0."""
+    return [r for r in radii if not (isinstance(r, (int, float)) and math.isfinite(r) and r >= 0)]
 
 
 def output_name(checkpoint_name: str = checkpoint.CHECKPOINT) -> str:
@@ -121,10 +126,7 @@ def split_curvature(
         value = float(loss())
     # R1 at the radii asked for, the same for every run (a run's own training radius is not
     # comparable across arms; Theorem 1's terms below carry it)
-    r1 = {"0": squared_gradient_norm(loss, params)}
-    r1.update(
-        {f"{rho:g}": first_order_sharpness(loss, params, rho, seed=seed) for rho in sorted(set(radii)) if rho > 0}
-    )
+    r1 = r1_by_radius(loss, params, (0.0, *radii), seed)
     out: dict[str, Any] = {
         "definition": split.definition,
         **split.info,
@@ -173,12 +175,7 @@ def theorem_terms(agent: Any, env: Any, cfg: Any, episodes: int, radii: list[flo
     def one_step() -> torch.Tensor:  # the mean one-step latent error over all n transitions
         return sum(fn() * (e.numel() / n) for fn, _, e in parts)
 
-    r1 = {
-        f"{rho:g}": squared_gradient_norm(one_step, params)
-        if rho == 0
-        else first_order_sharpness(one_step, params, rho)
-        for rho in radii
-    }
+    r1 = r1_by_radius(one_step, params, radii)
     l_hat, m_loss = float(errors.mean()), float(errors.max())
     return {
         "name": COMPUTABLE_PART,
@@ -234,7 +231,7 @@ def diagnose_run(
     is the folder of the common datasets (one file per task, collected there with
     ``common_episodes`` and ``common_seed`` when missing); ``open_loop`` the longest open-loop
     horizon K measured on ``open_loop_windows`` windows (0: none)."""
-    bad_radii = [r for r in radii if not (isinstance(r, (int, float)) and math.isfinite(r) and r >= 0)]
+    bad_radii = invalid_radii(radii)
     if bad_radii:
         raise ValueError(f"R1 radii must be finite and >= 0, got {bad_radii}")
     bad = [s for s in splits if s not in SPLITS]

@@ -110,3 +110,14 @@ def squared_gradient_norm(loss_fn: LossFn, params: ParamsLike) -> float:
     """R1 at radius 0: ``||grad L(w)||^2``."""
     _, grads = gradient(loss_fn, param_list(params))
     return float(sum((g.double() ** 2).sum() for g in grads))
+
+
+def r1_by_radius(loss_fn: LossFn, params: ParamsLike, radii: Sequence[float], seed: int = 0) -> dict[str, float]:
+    """R1 at each of ``radii`` (each once, in order), keyed as printed (``f"{rho:g}"``): at radius 0
+    ``||grad L(w)||^2``, elsewhere :func:`first_order_sharpness`."""
+    return {
+        f"{rho:g}": squared_gradient_norm(loss_fn, params)
+        if rho == 0
+        else first_order_sharpness(loss_fn, params, rho, seed=seed)
+        for rho in sorted(set(radii))
+    }

@@ -43,6 +43,12 @@ def _spread(values: list[float]) -> str:
     return f"{m:.{d}f} ± {s:.{d}f}" if math.isfinite(s) else f"{m:.{d}f} (one seed)"
 
 
+def _spread_small(values: list[float]) -> str:
+    """Mean ± SEM in significant digits, for quantities far below 1 (open-loop errors, R1)."""
+    spread = f" ± {sem(values):.2g}" if len(values) > 1 else " (one seed)"
+    return f"{np.mean(values):.3g}{spread}"
+
+
 def _figure(alt: str, draw: Callable[[], Path]) -> str:
     """A Markdown image line for the figure ``draw`` writes, or why there is none."""
     try:
@@ -320,12 +326,7 @@ def _open_loop_lines(
         for (task, method, rho), group in sorted(found.items()):
             values = [v for _, d in group if (v := last(d, split)) is not None]
             if values:
-                spread = (
-                    f" ± {sem(values):.2g}" if len(values) > 1 else " (one seed)"
-                )  # small numbers: significant digits
-                lines.append(
-                    f"| {task} | {split} | {method} | {rho:g} | {len(values)} | {np.mean(values):.3g}{spread} |"
-                )
+                lines.append(f"| {task} | {split} | {method} | {rho:g} | {len(values)} | {_spread_small(values)} |")
     lines += _paired_by_split(
         found,
         splits,
@@ -377,10 +378,7 @@ def _r1_lines(
             r1s = [d["splits"][split]["r1"] for _, d in group if "r1" in d["splits"].get(split, {})]
             if not r1s:
                 continue
-            cells = []
-            for r in radii:
-                values = [x[r] for x in r1s]
-                cells.append(f"{np.mean(values):.3g}" + (f" ± {sem(values):.2g}" if len(values) > 1 else " (one seed)"))
+            cells = [_spread_small([x[r] for x in r1s]) for r in radii]
             lines.append(f"| {task} | {split} | {method} | {rho:g} | {len(r1s)} | " + " | ".join(cells) + " |")
     for r in radii:
         lines += _paired_by_split(
