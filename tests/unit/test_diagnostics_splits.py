@@ -4,6 +4,7 @@ of a split's whole loss against the full Hessian of that loss."""
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -101,7 +102,11 @@ class Regression:
         return loss, dict(self.model.named_parameters()), ((self.model(batch["x"]) - batch["y"]) ** 2).mean(-1)
 
 
-def _hessian(model: nn.Module, batches: list[dict[str, Tensor]], shares: list[float]) -> Tensor:
+def _flat_loss(
+    model: nn.Module, batches: list[dict[str, Tensor]], shares: list[float]
+) -> tuple[Callable[[Tensor], Tensor], Tensor]:
+    """The split's weighted MSE as a function of one flat parameter vector (built independently of
+    split_curvature, by a functional call), and the model's parameters as that vector."""
     names = [k for k, _ in model.named_parameters()]
     shapes = [p.shape for p in model.parameters()]
     flat = torch.cat([p.detach().reshape(-1) for p in model.parameters()])
@@ -112,19 +117,29 @@ def _hessian(model: nn.Module, batches: list[dict[str, Tensor]], shares: list[fl
             c * ((functional_call(model, params, (b["x"],)) - b["y"]) ** 2).mean() for c, b in zip(shares, batches)
         )
 
-    return torch.func.hessian(f)(flat)
+    return f, flat
 
 
-def test_lambda_max_is_that_of_the_splits_whole_weighted_loss() -> None:
-    agent = Regression()
-    g = torch.Generator().manual_seed(3)
-    batches = [
+def _batches(seed: int) -> list[dict[str, Tensor]]:
+    """Three float64 regression batches of 16, 9 and 4 samples."""
+    g = torch.Generator().manual_seed(seed)
+    return [
         {
             "x": torch.randn(n, 3, generator=g, dtype=torch.float64),
             "y": torch.randn(n, 2, generator=g, dtype=torch.float64),
         }
         for n in (16, 9, 4)
     ]
+
+
+def _hessian(model: nn.Module, batches: list[dict[str, Tensor]], shares: list[float]) -> Tensor:
+    f, flat = _flat_loss(model, batches, shares)
+    return torch.func.hessian(f)(flat)
+
+
+def test_lambda_max_is_that_of_the_splits_whole_weighted_loss() -> None:
+    agent = Regression()
+    batches = _batches(3)
     weights = [16.0, 9.0 * 3, 4.0 * 0.5]
     out = split_curvature(agent, Split("test", "three batches", batches, weights), k=2, max_iter=60, seed=0, slq=False)
     total = sum(weights)
@@ -140,32 +155,14 @@ def test_r1_is_that_of_the_splits_whole_weighted_loss() -> None:
     """R1 per split against the same ascent on an independently built weighted loss (a functional
     call over a flat parameter vector), and radius 0's ||grad||^2 against torch.func's gradient."""
     agent = Regression()
-    g = torch.Generator().manual_seed(4)
-    batches = [
-        {
-            "x": torch.randn(n, 3, generator=g, dtype=torch.float64),
-            "y": torch.randn(n, 2, generator=g, dtype=torch.float64),
-        }
-        for n in (16, 9, 4)
-    ]
+    batches = _batches(4)
     weights = [16.0, 9.0 * 3, 4.0 * 0.5]
     split = Split("test", "three batches", batches, weights)
     before = [p.detach().clone() for p in agent.model.parameters()]
     out = split_curvature(agent, split, k=1, max_iter=40, seed=0, slq=False, radii=(0.1, 1e-2, 0.1))
     assert all(torch.equal(a, b) for a, b in zip(before, agent.model.parameters()))  # restored bit for bit
     assert sorted(out["r1"]) == ["0", "0.01", "0.1"]
-    shares = [w / sum(weights) for w in weights]
-    names = [k for k, _ in agent.model.named_parameters()]
-    shapes = [p.shape for p in agent.model.parameters()]
-
-    def f(w: Tensor) -> Tensor:
-        params = {k: part.view(s) for k, part, s in zip(names, torch.split(w, [math.prod(s) for s in shapes]), shapes)}
-        return sum(
-            c * ((functional_call(agent.model, params, (b["x"],)) - b["y"]) ** 2).mean()
-            for c, b in zip(shares, batches)
-        )
-
-    flat = torch.cat([p.detach().reshape(-1) for p in agent.model.parameters()])
+    f, flat = _flat_loss(agent.model, batches, [w / sum(weights) for w in weights])
     assert out["r1"]["0"] == pytest.approx(float((torch.func.grad(f)(flat) ** 2).sum()), rel=1e-10)
     w = flat.clone().requires_grad_(True)
     for rho in (1e-2, 0.1):

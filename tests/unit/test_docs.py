@@ -70,22 +70,32 @@ def test_every_readme_command_parses() -> None:
             _config(args.overrides)
 
 
+RESULTS = ROOT / "docs" / "results"
+
+
+def _run_script(*command: str | Path) -> subprocess.CompletedProcess[str]:
+    """A study's script run by this interpreter, its output captured."""
+    return subprocess.run([sys.executable, *map(str, command)], capture_output=True, text=True, timeout=120)
+
+
+def _output(*command: str | Path) -> str:
+    """What a study's script prints, having exited 0."""
+    done = _run_script(*command)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return done.stdout
+
+
 def test_the_offline_studys_tables_and_quoted_figures_are_what_its_raw_runs_give() -> None:
     pytest.importorskip("scipy.stats")
-    script = ROOT / "docs" / "results" / "offline-mechanism" / "check_numbers.py"
-    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr[-3000:]
-    assert "0 mismatches" in done.stdout
+    assert "0 mismatches" in _output(RESULTS / "offline-mechanism" / "check_numbers.py")
 
 
 def test_the_rho_zero_studys_summary_is_what_its_raw_runs_give() -> None:
     pytest.importorskip("scipy.stats")
-    study = ROOT / "docs" / "results" / "rho-zero"
-    baselines = ROOT / "docs" / "results" / "offline-mechanism" / "runs" / "offline-tiny-radii"
-    command = [sys.executable, str(study / "variants.py"), "summary", "--out", str(study / "runs")]
-    done = subprocess.run([*command, "--baselines", str(baselines)], capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr[-3000:]
-    assert done.stdout == (study / "summary.md").read_text()
+    study = RESULTS / "rho-zero"
+    baselines = RESULTS / "offline-mechanism" / "runs" / "offline-tiny-radii"
+    out = _output(study / "variants.py", "summary", "--out", study / "runs", "--baselines", baselines)
+    assert out == (study / "summary.md").read_text()
 
 
 def test_the_online_reports_paired_tests_are_what_an_independent_recomputation_gives(tmp_path: Path) -> None:
@@ -95,22 +105,14 @@ def test_the_online_reports_paired_tests_are_what_an_independent_recomputation_g
     pytest.importorskip("matplotlib")
     from flatwm.cli import main
 
-    runs = ROOT / "docs" / "results" / "kernel-fix" / "cpu-mini-retrained"
+    runs = RESULTS / "kernel-fix" / "cpu-mini-retrained"
     assert main(["report", str(runs), "--out", str(tmp_path), "--sam-cost", "1.3"]) == 0
-    script = [sys.executable, str(ROOT / "docs" / "results" / "online-cpu" / "check_returns.py"), str(runs)]
-    done = subprocess.run(
-        [*script, "--sam-cost", "1.3", "--report", str(tmp_path / "report.md")],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert done.returncode == 0, done.stderr[-3000:]
-    assert "6 tests checked" in done.stdout and "0 mismatches" in done.stdout
+    check = (RESULTS / "online-cpu" / "check_returns.py", runs, "--sam-cost", "1.3")
+    out = _output(*check, "--report", tmp_path / "report.md")
+    assert "6 tests checked" in out and "0 mismatches" in out
     report = tmp_path / "report.md"
     report.write_text(report.read_text().replace("| 165.7 | 176.1 |", "| 165.7 | 186.1 |", 1))
-    done = subprocess.run(
-        [*script, "--sam-cost", "1.3", "--report", str(report)], capture_output=True, text=True, timeout=120
-    )
+    done = _run_script(*check, "--report", report)
     assert done.returncode == 1 and "radius 0: report 186.1, recomputed 176.1" in done.stderr
     # seed 1 left out: the report given only seeds 2 and 3's runs, the check told the same
     without = tmp_path / "without-seed-1"
@@ -118,47 +120,30 @@ def test_the_online_reports_paired_tests_are_what_an_independent_recomputation_g
         main(["report", *map(str, sorted(runs.glob("*/*/*/seed[23]-*"))), "--out", str(without), "--sam-cost", "1.3"])
         == 0
     )
-    done = subprocess.run(
-        [*script, "--sam-cost", "1.3", "--seeds", "2,3", "--report", str(without / "report.md")],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert done.returncode == 0, done.stderr[-3000:]
-    assert "6 tests checked" in done.stdout and "0 mismatches" in done.stdout
+    out = _output(*check, "--seeds", "2,3", "--report", without / "report.md")
+    assert "6 tests checked" in out and "0 mismatches" in out
 
 
 def test_the_walker_run_re_measurement_tables_are_what_the_committed_runs_give() -> None:
     pytest.importorskip("scipy.stats")
-    runs = ROOT / "docs" / "results" / "offline-mechanism" / "runs"
-    script = ROOT / "docs" / "results" / "kernel-fix" / "walker3000_tables.py"
-    done = subprocess.run(
-        [sys.executable, str(script), str(runs / "offline-walker-3000"), str(runs / "offline-walker-3000-7fdc9c1")],
-        capture_output=True,
-        text=True,
-        timeout=120,
+    runs = RESULTS / "offline-mechanism" / "runs"
+    out = _output(
+        RESULTS / "kernel-fix" / "walker3000_tables.py",
+        runs / "offline-walker-3000",
+        runs / "offline-walker-3000-7fdc9c1",
     )
-    assert done.returncode == 0, done.stderr[-3000:]
-    assert done.stdout == (ROOT / "docs" / "results" / "kernel-fix" / "walker-3000-tables.md").read_text()
+    assert out == (RESULTS / "kernel-fix" / "walker-3000-tables.md").read_text()
 
 
 def test_the_batch_size_tables_are_what_the_committed_runs_give() -> None:
     pytest.importorskip("scipy.stats")
-    study = ROOT / "docs" / "results" / "offline-mechanism"
-    runs = [str(study / "runs" / "offline-walker-3000"), str(study / "runs" / "offline-batch-256")]
-    done = subprocess.run(
-        [sys.executable, str(study / "batch_size.py"), *runs], capture_output=True, text=True, timeout=120
-    )
-    assert done.returncode == 0, done.stderr[-3000:]
-    assert done.stdout == (study / "batch-size.md").read_text()
+    study = RESULTS / "offline-mechanism"
+    out = _output(study / "batch_size.py", study / "runs" / "offline-walker-3000", study / "runs" / "offline-batch-256")
+    assert out == (study / "batch-size.md").read_text()
 
 
 def test_the_online_pilots_table_is_what_its_committed_runs_give() -> None:
     pytest.importorskip("torch")
-    study = ROOT / "docs" / "results" / "online-cpu"
-    script = [sys.executable, str(study / "pilot.py"), str(study / "runs" / "online-cpu")]
-    done = subprocess.run(
-        [*script, "--random", str(study / "random-policy.csv")], capture_output=True, text=True, timeout=120
-    )
-    assert done.returncode == 0, done.stderr[-3000:]
-    assert done.stdout == (study / "pilot.md").read_text()
+    study = RESULTS / "online-cpu"
+    out = _output(study / "pilot.py", study / "runs" / "online-cpu", "--random", study / "random-policy.csv")
+    assert out == (study / "pilot.md").read_text()
