@@ -51,13 +51,18 @@ def load(root: Path) -> dict[float, dict[int, dict]]:
     return out
 
 
+def relative_change(x: np.ndarray, x0: np.ndarray) -> str:
+    """The mean paired difference over the radius-0 mean, and the two-tailed paired t-test's p."""
+    return f"{100 * (x - x0).mean() / abs(x0.mean()):+.1f}% (p = {stats.ttest_rel(x, x0).pvalue:.2g}"
+
+
 def change(runs: dict[float, dict[int, dict]], rho: float, key: str) -> str:
     base, arm = runs.get(0.0, {}), runs.get(rho, {})
     seeds = sorted(set(base) & set(arm))
     if len(seeds) < 2:
         return "-"
     x, x0 = np.array([arm[s][key] for s in seeds]), np.array([base[s][key] for s in seeds])
-    return f"{100 * (x - x0).mean() / abs(x0.mean()):+.1f}% (p = {stats.ttest_rel(x, x0).pvalue:.2g})"
+    return relative_change(x, x0) + ")"
 
 
 def first_reach(curve: dict[str, np.ndarray], level: float) -> float:
@@ -69,6 +74,11 @@ def first_reach(curve: dict[str, np.ndarray], level: float) -> float:
     if i == 0 or v[i - 1] == v[i]:
         return float(u[i])
     return float(u[i - 1] + (v[i - 1] - level) / (v[i - 1] - v[i]) * (u[i] - u[i - 1]))
+
+
+def lowest_update(curve: dict[str, np.ndarray]) -> float:
+    """The logged update where the held-out loss was lowest."""
+    return float(curve["update"][int(np.argmin(curve[HELD]))])
 
 
 def held_at(curve: dict[str, np.ndarray], update: float) -> float:
@@ -84,7 +94,7 @@ def read_points(arm: dict, base: dict, comparison: str) -> tuple[float, float]:
     if comparison == "equal fit":
         level = max(float(a[TRAIN][-1]), float(b[TRAIN][-1]))
         return first_reach(a, level), first_reach(b, level)
-    return last, float(b["update"][int(np.argmin(b[HELD]))])  # radius 0 early-stopped
+    return last, lowest_update(b)  # radius 0 early-stopped
 
 
 def compared(runs: dict[float, dict[int, dict]], rho: float, comparison: str) -> str:
@@ -94,9 +104,7 @@ def compared(runs: dict[float, dict[int, dict]], rho: float, comparison: str) ->
     x = np.array([held_at(arm[s]["curve"], u) for s, (u, _) in zip(seeds, points)])
     x0 = np.array([held_at(base[s]["curve"], u0) for s, (_, u0) in zip(seeds, points)])
     where = "/".join(f"{u0:.0f}" for _, u0 in points)
-    return (
-        f"{100 * (x - x0).mean() / abs(x0.mean()):+.1f}% (p = {stats.ttest_rel(x, x0).pvalue:.2g}; radius 0 at {where})"
-    )
+    return relative_change(x, x0) + f"; radius 0 at {where})"
 
 
 def main() -> int:
@@ -123,10 +131,7 @@ def main() -> int:
     print()
     print(f"| radius 0 | {head} |")
     print("|---|---|---|")
-    lowest = [
-        ", ".join(f"{r['curve']['update'][int(np.argmin(r['curve'][HELD]))]:.0f}" for _, r in sorted(s[0.0].items()))
-        for s in studies
-    ]
+    lowest = [", ".join(f"{lowest_update(r['curve']):.0f}" for _, r in sorted(s[0.0].items())) for s in studies]
     above = [
         f"{100 * np.mean([r['curve'][HELD][-1] / r['curve'][HELD].min() - 1 for r in s[0.0].values()]):+.1f}%"
         for s in studies
