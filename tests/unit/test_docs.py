@@ -109,7 +109,7 @@ def test_the_online_reports_paired_tests_are_what_an_independent_recomputation_g
     assert main(["report", str(runs), "--out", str(tmp_path), "--sam-cost", "1.3"]) == 0
     check = (RESULTS / "online-cpu" / "check_returns.py", runs, "--sam-cost", "1.3")
     out = _output(*check, "--report", tmp_path / "report.md")
-    assert "6 tests checked" in out and "0 mismatches" in out
+    assert "8 tests checked" in out and "0 mismatches" in out
     report = tmp_path / "report.md"
     report.write_text(report.read_text().replace("| 165.7 | 176.1 |", "| 165.7 | 186.1 |", 1))
     done = _run_script(*check, "--report", report)
@@ -121,7 +121,7 @@ def test_the_online_reports_paired_tests_are_what_an_independent_recomputation_g
         == 0
     )
     out = _output(*check, "--seeds", "2,3", "--report", without / "report.md")
-    assert "6 tests checked" in out and "0 mismatches" in out
+    assert "8 tests checked" in out and "0 mismatches" in out
 
 
 def test_the_walker_run_re_measurement_tables_are_what_the_committed_runs_give() -> None:

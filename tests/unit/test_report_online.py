@@ -1,5 +1,5 @@
 """The online study's per-arm section on hand-written run directories: arms never pooled, the final
-return, AUC and equal-compute return paired by seed, Fisher over tasks, Holm/BH, the power line."""
+return, AUC and both at equal compute, paired by seed, Fisher over tasks, Holm/BH, the power line."""
 
 from __future__ import annotations
 
@@ -72,6 +72,17 @@ def test_each_arm_is_paired_with_radius_0_on_final_auc_and_equal_compute(records
     # each seed's arm curve (1, b/2 + up, b + up), read 60% of the way from step 500 to 1000
     at_800 = [b / 2 + up + 0.6 * (b / 2) for b, up in ((110.0, 20.0), (120.0, 20.0), (130.0, 5.0))]
     assert eq["treated"] == pytest.approx(np.mean(at_800)) and eq["control"] == pytest.approx(120.0)
+    # AUC at equal compute: the window is compute [0, 1000] plain steps, which the arm spends on its steps
+    # [0, 800]: trapezoids over 0-500 and 500-800 of its own curve, over 800; radius 0 over its whole span
+    ea = next(
+        r for r in table if r["task"] == "dmc/walker-walk" and r["rho"] == 1e-2 and r["metric"] == "auc_equal_compute"
+    )
+    arm_means = [
+        ((1 + b / 2 + up) / 2 * 500 + (b / 2 + up + b / 2 + up + 0.6 * b / 2) / 2 * 300) / 800
+        for b, up in ((110.0, 20.0), (120.0, 20.0), (130.0, 5.0))
+    ]
+    assert ea["cost"] == pytest.approx(1.25) and ea["treated"] == pytest.approx(np.mean(arm_means))
+    assert ea["control"] == pytest.approx(a["control"])
     tied = next(r for r in table if r["rho"] == 2.5e-5 and r["metric"] == "final")
     assert math.isnan(tied["t"]) and tied["p_two"] == 1.0
     for r in table:

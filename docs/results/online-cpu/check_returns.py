@@ -5,7 +5,9 @@ Independent of flatwm's report code: the standard library reads each run's ``con
 ``eval.csv``, scipy tests. The definitions are the report's: a task's evaluation steps are those
 every run of it reached; *final* is the return at the last of them, *auc* the trapezoidal area over
 them divided by their span, *final_equal_compute* the arm's return at step N / cost (interpolated)
-against radius 0's at N; pairs by seed; rel is the mean paired difference over radius 0's mean; p
+against radius 0's at N, *auc_equal_compute* each run's mean return over the compute window
+[first x max(1, cost), N x min(1, cost)] plain steps (computed here by the change of variables
+c = step x cost: the arm's mean over steps [lo / cost, hi / cost], radius 0's over [lo, hi]); pairs by seed; rel is the mean paired difference over radius 0's mean; p
 one-tailed against H1: the arm is higher, two-tailed beside it, Holm and Benjamini-Hochberg over
 every test.
 
@@ -34,7 +36,7 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
-METRICS = ("final", "auc", "final_equal_compute")
+METRICS = ("final", "auc", "final_equal_compute", "auc_equal_compute")
 
 
 def load(root: Path, seeds: set[int] | None = None) -> dict[str, dict[float, dict[int, dict[int, float]]]]:
@@ -48,6 +50,12 @@ def load(root: Path, seeds: set[int] | None = None) -> dict[str, dict[float, dic
             evals = {int(r["step"]): float(r["episode_reward"]) for r in csv.DictReader(f)}
         runs[config["task"]][float(config["sam"]["rho"])][int(config["seed"])] = evals
     return runs
+
+
+def mean_over(curve: dict[int, float], steps: list[int], lo: float, hi: float) -> float:
+    """The mean of the curve, linear between its returns at ``steps``, over steps [lo, hi]."""
+    x = [lo] + [s for s in steps if lo < s < hi] + [hi]
+    return float(np.trapezoid(np.interp(x, steps, [curve[s] for s in steps]), x) / (hi - lo))
 
 
 def holm(p: list[float]) -> list[float]:
@@ -85,9 +93,14 @@ def tests(root: Path, cost: float, seeds: set[int] | None = None) -> list[dict]:
                 elif metric == "auc":
                     values = [(np.trapezoid([a[s] for s in steps], steps) / (last - steps[0]),
                                np.trapezoid([b[s] for s in steps], steps) / (last - steps[0])) for a, b in pairs]  # fmt: skip
-                else:
+                elif metric == "final_equal_compute":
                     values = [
                         (float(np.interp(last / cost, sorted(a), [a[s] for s in sorted(a)])), b[last]) for a, b in pairs
+                    ]
+                else:
+                    lo, hi = steps[0] * max(1.0, cost), last * min(1.0, cost)
+                    values = [
+                        (mean_over(a, steps, lo / cost, hi / cost), mean_over(b, steps, lo, hi)) for a, b in pairs
                     ]
                 x, x0 = np.array(values).T
                 t = stats.ttest_rel(x, x0)

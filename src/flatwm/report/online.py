@@ -1,6 +1,6 @@
 """An online study's arms against radius 0: each SAM radius (and target) of an agent against the
 same agent at radius 0 on the same task, paired by seed, on the final return, the area under the
-learning curve, and the final return at equal compute; Fisher's combination over tasks, Holm and
+learning curve, and both at equal compute; Fisher's combination over tasks, Holm and
 Benjamini-Hochberg over every test of the section, and the smallest difference the seeds could
 detect beside the paper's claimed improvements.
 
@@ -8,8 +8,12 @@ Definitions (printed with the section):
 - an arm is (agent, SAM target, radius); radius 0 is the agent without SAM;
 - the evaluation steps of a task are those every run of it reached; *final*: the return at the last
   of them; *AUC*: the mean return over them (trapezoids over the steps, divided by their span);
-- *equal compute*: a SAM step (act and update) costs ``cost`` plain ones; the arm's return at step
-  N / cost (interpolated between its evaluations) against radius 0's at N, the last common step;
+- *equal compute*: a SAM step (act and update) costs ``cost`` plain ones, so the arm at step s has
+  spent the compute of s x cost plain steps. *final_equal_compute*: the arm's return at step N / cost
+  (interpolated between its evaluations) against radius 0's at N, the last common step;
+  *auc_equal_compute*: each run's mean return over the window of compute both spent on the common
+  steps, [first x max(1, cost), N x min(1, cost)] in plain steps, each curve linear between its
+  evaluations as a function of its own compute;
 - the relative difference is the mean paired difference over radius 0's mean.
 """
 
@@ -31,7 +35,8 @@ from flatwm.report.stats import (
     two_tailed,
 )
 
-METRICS = ("final", "auc", "final_equal_compute")
+METRICS = ("final", "auc", "final_equal_compute", "auc_equal_compute")
+EQUAL_COMPUTE = ("final_equal_compute", "auc_equal_compute")
 
 Arm = tuple[str, str, float]  # agent, SAM target, radius
 
@@ -56,6 +61,17 @@ def auc(r: RunRecord, steps: list[int]) -> float:
     y = np.array([r.evals[s] for s in steps], dtype=float)
     x = np.array(steps, dtype=float)
     return float(np.sum((y[1:] + y[:-1]) / 2 * np.diff(x)) / (x[-1] - x[0]))
+
+
+def auc_at_compute(r: RunRecord, steps: list[int], cost: float, lo: float, hi: float) -> float:
+    """The mean over compute [lo, hi] (in plain steps) of r's return at compute c, its return at step
+    c / cost, linear between its evaluations at ``steps``: exact trapezoids over the curve's kinks."""
+    x = np.array(steps, dtype=float) * cost
+    if not (len(x) >= 2 and x[0] <= lo < hi <= x[-1]):
+        return math.nan
+    grid = np.unique(np.concatenate([[lo, hi], x[(x > lo) & (x < hi)]]))
+    y = np.interp(grid, x, [r.evals[s] for s in steps])
+    return float(np.sum((y[1:] + y[:-1]) / 2 * np.diff(grid)) / (hi - lo))
 
 
 def return_at(r: RunRecord, step: float) -> float:
@@ -96,8 +112,16 @@ def rows(records: list[RunRecord], sam_cost: float | None = None) -> list[dict[s
                     values = [(a.evals[last], b.evals[last]) for a, b in pairs]
                 elif metric == "auc":
                     values = [(auc(a, steps), auc(b, steps)) for a, b in pairs]
+                elif not cost > 0:
+                    values = []
+                elif metric == "final_equal_compute":
+                    values = [(return_at(a, last / cost), b.evals[last]) for a, b in pairs]
                 else:
-                    values = [(return_at(a, last / cost), b.evals[last]) for a, b in pairs] if cost > 0 else []
+                    lo, hi = steps[0] * max(1.0, cost), last * min(1.0, cost)
+                    values = [
+                        (auc_at_compute(a, steps, cost, lo, hi), auc_at_compute(b, steps, 1.0, lo, hi))
+                        for a, b in pairs
+                    ]
                 values = [(a, b) for a, b in values if math.isfinite(a) and math.isfinite(b)]
                 row: dict[str, Any] = {
                     "task": task,
@@ -105,7 +129,7 @@ def rows(records: list[RunRecord], sam_cost: float | None = None) -> list[dict[s
                     "rho": arm[2],
                     "metric": metric,
                     "step": last,
-                    "cost": cost if metric == "final_equal_compute" else math.nan,
+                    "cost": cost if metric in EQUAL_COMPUTE else math.nan,
                     "seeds": len(values),
                 }
                 if len(values) >= 2:
@@ -157,7 +181,9 @@ def section(records: list[RunRecord], out: Path | None, paper_gains: list[float]
         "radius 0 on the same task. The evaluation steps of a task are those every run of it reached. *final*: "
         "the return at the last of them; *auc*: the mean return over them (trapezoids, over their span); "
         "*final_equal_compute*: the arm's return at step N / cost, interpolated between its evaluations, against "
-        "radius 0's at N, with cost the arm's wall time per step over radius 0's "
+        "radius 0's at N; *auc_equal_compute*: each run's mean return over the compute both spent on those steps, "
+        "[first x max(1, cost), N x min(1, cost)] plain steps, the arm's curve read at step c / cost; cost: the "
+        "arm's wall time per step over radius 0's "
         + (
             "as given (--sam-cost)"
             if sam_cost is not None
