@@ -109,11 +109,17 @@ def test_the_online_reports_paired_tests_are_what_an_independent_recomputation_g
     assert main(["report", str(runs), "--out", str(tmp_path), "--sam-cost", "1.3"]) == 0
     check = (RESULTS / "online-cpu" / "check_returns.py", runs, "--sam-cost", "1.3")
     out = _output(*check, "--report", tmp_path / "report.md")
-    assert "8 tests checked" in out and "0 mismatches" in out
+    assert "\n18 tests checked" in out and "0 mismatches" in out
     report = tmp_path / "report.md"
-    report.write_text(report.read_text().replace("| 165.7 | 176.1 |", "| 165.7 | 186.1 |", 1))
+    text = report.read_text()
+    report.write_text(
+        text.replace("| 165.7 | 176.1 |", "| 165.7 | 186.1 |", 1).replace(
+            "| 0.9547 | 0.9709 |", "| 0.9547 | 0.9809 |", 1
+        )
+    )
     done = _run_script(*check, "--report", report)
     assert done.returncode == 1 and "radius 0: report 186.1, recomputed 176.1" in done.stderr
+    assert "'common lambda_max @end') radius 0: report 0.9809, recomputed 0.9709" in done.stderr  # the mechanism's
     # seed 1 left out: the report given only seeds 2 and 3's runs, the check told the same
     without = tmp_path / "without-seed-1"
     assert (
@@ -121,7 +127,7 @@ def test_the_online_reports_paired_tests_are_what_an_independent_recomputation_g
         == 0
     )
     out = _output(*check, "--seeds", "2,3", "--report", without / "report.md")
-    assert "8 tests checked" in out and "0 mismatches" in out
+    assert "\n18 tests checked" in out and "0 mismatches" in out
 
 
 def test_the_walker_run_re_measurement_tables_are_what_the_committed_runs_give() -> None:

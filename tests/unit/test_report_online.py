@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -106,3 +108,74 @@ def test_the_section_states_its_definitions_counts_fisher_and_power_and_the_retu
     one = comparisons(cells, "tdmpc2_sam rho=0.01", "tdmpc2")
     assert one["tasks"] == ["dmc/cheetah-run", "dmc/walker-walk"] and one["fisher"] is not None
     assert section([r for r in records if not r.sam["rho"]], None, []) == ""
+
+
+def _diagnose(d: Path, lam: float, name: str = "diagnostics.json") -> None:
+    """A hand-written ``flatwm diagnose`` result: each split's measures a multiple of ``lam``."""
+    splits = {
+        split: {
+            "loss": lam / 100 * scale,
+            "lambda_max": lam * scale,
+            "r1": {"0": lam / 10 * scale, "0.01": lam / 5 * scale},
+            "open_loop": {"latent": [lam / 50 * k * scale for k in range(1, 17)]},
+        }
+        for split, scale in (("train", 1.0), ("common", 1.5))
+    }
+    (d / name).write_text(json.dumps({"step": 1000, "splits": splits}))
+
+
+def test_the_mechanism_is_tested_in_the_papers_direction_in_one_family_and_recomputed_from_the_files(
+    records: list, tmp_path: Path
+) -> None:
+    """Value errors and every diagnosed measure, arm against radius 0 (H1: lower), adjusted with the
+    returns as one family; docs/results/online-cpu/check_returns.py recomputes all of it from the files."""
+    lams = {}
+    for r in records:
+        # 1e-2 flattens by a half, with a little seed noise; 2.5e-5 equals radius 0
+        lam = (2.0 + r.seed) * (0.5 + 0.01 * r.seed if r.sam["rho"] == 1e-2 else 1.0)
+        lams[(r.task, r.sam["rho"], r.seed)] = lam
+        _diagnose(r.run_dir, lam)
+        _diagnose(r.run_dir, 2 * lam, "diagnostics_500.json")
+        (r.run_dir / "value_error.csv").write_text(
+            "step,episode,v_hat,v_mc,abs_error,centred_mae_states\n"
+            f"0,0,1,1,0,0\n1000,0,1,2,{lam},{lam / 2}\n1000,1,1,2,{3 * lam},{lam}\n"
+        )
+    records = load_runs([tmp_path])
+    table = rows(records, sam_cost=1.25)
+    names = {r["measure"] for r in table if r["task"] == "dmc/walker-walk" and r["rho"] == 1e-2 and "measure" in r}
+    for at in ("500", "end"):
+        for split in ("train", "common"):
+            for q in ("consistency loss", "lambda_max", "R1 r=0", "R1 r=0.01", "open-loop k=16"):
+                assert f"{split} {q} @{at}" in names
+    assert {"value error, bias removed @1000", "abs(V - V-hat) @1000"} <= names and len(names) == 22
+    row = next(
+        r
+        for r in table
+        if r["task"] == "dmc/walker-walk" and r["rho"] == 1e-2 and r.get("measure") == "common lambda_max @end"
+    )
+    arm = [1.5 * lams[("dmc/walker-walk", 1e-2, s)] for s in (1, 2, 3)]
+    base = [1.5 * lams[("dmc/walker-walk", 0.0, s)] for s in (1, 2, 3)]
+    assert row["treated"] == pytest.approx(np.mean(arm)) and row["control"] == pytest.approx(np.mean(base))
+    assert row["p_one"] == pytest.approx(scipy_stats.ttest_rel(arm, base, alternative="less").pvalue, rel=1e-6)
+    assert row["p_two"] == pytest.approx(scipy_stats.ttest_rel(arm, base).pvalue, rel=1e-6)
+    ve = next(r for r in table if r.get("measure") == "value error, bias removed @1000" and r["rho"] == 1e-2)
+    assert ve["control"] == pytest.approx(np.mean([0.75 * lams[(ve["task"], 0.0, s)] for s in (1, 2, 3)]))
+    # one family: Holm multiplies the smallest p by the number of tests, returns and mechanism together
+    tested = [r for r in table if "p_two" in r]
+    assert len(tested) == 2 * 2 * (4 + 22)
+    smallest = min(tested, key=lambda r: r["p_two"])
+    assert smallest["p_two_holm"] == pytest.approx(min(1.0, len(tested) * smallest["p_two"]))
+    text = section(records, None, paper_dmc_gains(), sam_cost=1.25)
+    assert f"{len(tested)} tests (16 of returns, 88 of the mechanism)" in text
+    assert "| task | arm | measure | seeds |" in text
+    # the independent recomputation agrees with the report's tables, and catches a changed cell
+    (tmp_path / "report.md").write_text(text)
+    script = Path(__file__).parents[2] / "docs" / "results" / "online-cpu" / "check_returns.py"
+    check = [sys.executable, str(script), str(tmp_path), "--sam-cost", "1.25", "--report", str(tmp_path / "report.md")]
+    done = subprocess.run(check, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and f"\n{len(tested)} tests checked" in done.stdout and "0 mismatches" in done.stdout
+    cell = f"| common open-loop k=16 @500 | 3 | {2 * 1.5 * 16 / 50 * np.mean(arm) / 1.5:.4g} |"
+    assert cell in text
+    (tmp_path / "report.md").write_text(text.replace(cell, cell.replace("| 3 |", "| 2 |"), 1))
+    done = subprocess.run(check, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 1 and "'common open-loop k=16 @500') seeds: report 2, recomputed 3" in done.stderr

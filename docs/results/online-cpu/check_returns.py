@@ -1,25 +1,30 @@
-"""The online study's paired return tests, recomputed from the runs' ``eval.csv`` and checked
-against ``flatwm report``'s section "Each SAM arm against radius 0".
+"""The online study's paired tests, recomputed from the runs' files and checked against ``flatwm
+report``'s section "Each SAM arm against radius 0": the returns from each run's ``eval.csv``, the
+mechanism's measures from its ``value_error.csv`` and ``diagnostics*.json``.
 
-Independent of flatwm's report code: the standard library reads each run's ``config.json`` and
-``eval.csv``, scipy tests. The definitions are the report's: a task's evaluation steps are those
-every run of it reached; *final* is the return at the last of them, *auc* the trapezoidal area over
-them divided by their span, *final_equal_compute* the arm's return at step N / cost (interpolated)
-against radius 0's at N, *auc_equal_compute* each run's mean return over the compute window
-[first x max(1, cost), N x min(1, cost)] plain steps (computed here by the change of variables
-c = step x cost: the arm's mean over steps [lo / cost, hi / cost], radius 0's over [lo, hi]); pairs by seed; rel is the mean paired difference over radius 0's mean; p
-one-tailed against H1: the arm is higher, two-tailed beside it, Holm and Benjamini-Hochberg over
-every test.
+Independent of flatwm's report code: the standard library reads the files, scipy tests. The
+definitions are the report's: a task's evaluation steps are those every run of it reached; *final*
+is the return at the last of them, *auc* the trapezoidal area over them divided by their span,
+*final_equal_compute* the arm's return at step N / cost (interpolated) against radius 0's at N,
+*auc_equal_compute* each run's mean return over the compute window [first x max(1, cost), N x
+min(1, cost)] plain steps (computed here by the change of variables c = step x cost: the arm's
+mean over steps [lo / cost, hi / cost], radius 0's over [lo, hi]). The mechanism: the value errors'
+mean over the episodes of the last evaluation step every run of the task has them at, and per
+diagnosis (@end: ``diagnostics.json``; @K: ``diagnostics_K.json``) and split its consistency loss,
+lambda_max, R1 at each radius and the open-loop latent error at the longest horizon. Pairs by
+seed; rel is the mean paired difference over radius 0's mean; p one-tailed in the paper's direction
+(returns: the arm higher; the mechanism: the arm lower), two-tailed beside it, Holm and
+Benjamini-Hochberg over every test, returns and mechanism together (the report's family).
 
-    python docs/results/online-cpu/check_returns.py RUNS --sam-cost C                  # the table
-    python docs/results/online-cpu/check_returns.py RUNS --sam-cost C --report REPORT.md   # and check it
+    python docs/results/online-cpu/check_returns.py RUNS --sam-cost C                  # the tables
+    python docs/results/online-cpu/check_returns.py RUNS --sam-cost C --report REPORT.md   # and check them
     python docs/results/online-cpu/check_returns.py RUNS --sam-cost C --seeds 2,3,4,5      # seed 1 left out
 
 ``--seeds`` keeps only those seeds (the study's tests without seed 1, whose baseline runs chose the
 tasks; check them against ``flatwm report`` given only those seeds' run directories).
 
 ``--sam-cost`` must be the one the report was made with (``flatwm report --sam-cost``). Exit 1,
-naming each difference, where the report's table disagrees beyond its printed rounding.
+naming each difference, where the report's tables disagree beyond their printed rounding.
 """
 
 from __future__ import annotations
@@ -39,17 +44,53 @@ from scipy import stats
 METRICS = ("final", "auc", "final_equal_compute", "auc_equal_compute")
 
 
-def load(root: Path, seeds: set[int] | None = None) -> dict[str, dict[float, dict[int, dict[int, float]]]]:
-    """task -> rho -> seed -> {step: evaluation return}, of ``seeds`` (all where None)."""
-    runs: dict[str, dict[float, dict[int, dict[int, float]]]] = defaultdict(lambda: defaultdict(dict))
+def load(root: Path, seeds: set[int] | None = None) -> dict[str, dict[float, dict[int, Path]]]:
+    """task -> rho -> seed -> run directory, of ``seeds`` (all where None)."""
+    runs: dict[str, dict[float, dict[int, Path]]] = defaultdict(lambda: defaultdict(dict))
     for path in sorted(root.rglob("eval.csv")):
         config = json.loads((path.parent / "config.json").read_text())
-        if seeds is not None and int(config["seed"]) not in seeds:
-            continue
-        with path.open() as f:
-            evals = {int(r["step"]): float(r["episode_reward"]) for r in csv.DictReader(f)}
-        runs[config["task"]][float(config["sam"]["rho"])][int(config["seed"])] = evals
+        if seeds is None or int(config["seed"]) in seeds:
+            runs[config["task"]][float(config["sam"]["rho"])][int(config["seed"])] = path.parent
     return runs
+
+
+def returns(run: Path) -> dict[int, float]:
+    with (run / "eval.csv").open() as f:
+        return {int(r["step"]): float(r["episode_reward"]) for r in csv.DictReader(f)}
+
+
+def value_errors(run: Path) -> list[dict[str, str]]:
+    path = run / "value_error.csv"
+    if not path.exists():
+        return []
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def measures(run: Path, at_step: int | None) -> dict[str, float]:
+    """The mechanism's measures of one run, named as the report names them."""
+    out = {}
+    rows = [r for r in value_errors(run) if at_step is not None and int(r["step"]) == at_step]
+    for column, name in (("centred_mae_states", "value error, bias removed"), ("abs_error", "abs(V - V-hat)")):
+        values = [float(r[column]) for r in rows if r.get(column)]
+        if values:
+            out[f"{name} @{at_step}"] = sum(values) / len(values)
+    for path in run.glob("diagnostics*.json"):
+        kept = re.fullmatch(r"diagnostics(?:_(\d+))?\.json", path.name)
+        if kept is None:
+            continue
+        at = kept[1] or "end"
+        for split, m in json.loads(path.read_text()).get("splits", {}).items():
+            out |= {
+                f"{split} {q} @{at}": m[k]
+                for k, q in (("loss", "consistency loss"), ("lambda_max", "lambda_max"))
+                if k in m
+            }
+            out |= {f"{split} R1 r={radius} @{at}": v for radius, v in m.get("r1", {}).items()}
+            latent = m.get("open_loop", {}).get("latent") or []
+            if latent:
+                out[f"{split} open-loop k={len(latent)} @{at}"] = latent[-1]
+    return out
 
 
 def mean_over(curve: dict[int, float], steps: list[int], lo: float, hi: float) -> float:
@@ -76,17 +117,31 @@ def bh(p: list[float]) -> list[float]:
     return out.tolist()
 
 
+def paired(task: str, rho: float, values: list[tuple[float, float]], higher: bool) -> dict:
+    x, x0 = np.array(values).T
+    return {
+        "task": task, "rho": rho, "seeds": len(values), "arm": x.mean(), "r0": x0.mean(),
+        "rel": (x - x0).mean() / abs(x0.mean()) if x0.mean() else math.nan,
+        # every pair tied: scipy's p is NaN, the report's 1 (no evidence either way)
+        "p_one": np.nan_to_num(stats.ttest_rel(x, x0, alternative="greater" if higher else "less").pvalue, nan=1.0),
+        "p_two": np.nan_to_num(stats.ttest_rel(x, x0).pvalue, nan=1.0),
+    }  # fmt: skip
+
+
 def tests(root: Path, cost: float, seeds: set[int] | None = None) -> list[dict]:
     rows = []
     for task, arms in sorted(load(root, seeds).items()):
-        steps = sorted(set.intersection(*(set(e) for seeds in arms.values() for e in seeds.values())))
+        curves = {rho: {seed: returns(run) for seed, run in by_seed.items()} for rho, by_seed in arms.items()}
+        steps = sorted(set.intersection(*(set(e) for seeds in curves.values() for e in seeds.values())))
         if 0.0 not in arms or not steps:
             continue
         last = steps[-1]
-        for rho, seeds in sorted(arms.items()):
+        valued = [{int(r["step"]) for r in value_errors(run)} for by_seed in arms.values() for run in by_seed.values()]
+        at_step = max(set.intersection(*valued), default=None)
+        for rho, by_seed in sorted(curves.items()):
             if rho == 0:
                 continue
-            pairs = [(seeds[s], arms[0.0][s]) for s in sorted(seeds) if s in arms[0.0]]
+            pairs = [(by_seed[s], curves[0.0][s]) for s in sorted(by_seed) if s in curves[0.0]]
             for metric in METRICS:
                 if metric == "final":
                     values = [(a[last], b[last]) for a, b in pairs]
@@ -102,13 +157,15 @@ def tests(root: Path, cost: float, seeds: set[int] | None = None) -> list[dict]:
                     values = [
                         (mean_over(a, steps, lo / cost, hi / cost), mean_over(b, steps, lo, hi)) for a, b in pairs
                     ]
-                x, x0 = np.array(values).T
-                t = stats.ttest_rel(x, x0)
-                rows.append({
-                    "task": task, "rho": rho, "metric": metric, "seeds": len(values), "arm": x.mean(), "r0": x0.mean(),
-                    "rel": (x - x0).mean() / abs(x0.mean()) if x0.mean() else math.nan, "p_one": stats.ttest_rel(x, x0, alternative="greater").pvalue,
-                    "p_two": t.pvalue,
-                })  # fmt: skip
+                if len(values) >= 2:
+                    rows.append(paired(task, rho, values, higher=True) | {"metric": metric})
+            seeds_both = [s for s in sorted(by_seed) if s in arms[0.0]]
+            mine = {s: (measures(arms[rho][s], at_step), measures(arms[0.0][s], at_step)) for s in seeds_both}
+            names = sorted({k for a, b in mine.values() for k in a if k in b})
+            for name in names:
+                values = [(a[name], b[name]) for a, b in mine.values() if name in a and name in b]
+                if len(values) >= 2:
+                    rows.append(paired(task, rho, values, higher=False) | {"measure": name})
     for key, adjust in (("holm", holm), ("bh", bh)):
         for r, q in zip(rows, adjust([r["p_two"] for r in rows])):
             r[key] = q
@@ -117,44 +174,60 @@ def tests(root: Path, cost: float, seeds: set[int] | None = None) -> list[dict]:
 
 def table(rows: list[dict]) -> str:
     lines = [
-        "| task | rho | metric | seeds | arm | radius 0 | rel | p one-tailed | p two-tailed | Holm | BH |",
+        "| task | rho | test | seeds | arm | radius 0 | rel | p one-tailed | p two-tailed | Holm | BH |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['task']} | {r['rho']:g} | {r['metric']} | {r['seeds']} | {r['arm']:.1f} | {r['r0']:.1f} | "
-            f"{100 * r['rel']:+.1f}% | {r['p_one']:.2g} | {r['p_two']:.2g} | {r['holm']:.2g} | {r['bh']:.2g} |"
+            f"| {r['task']} | {r['rho']:g} | {r.get('metric') or r['measure']} | {r['seeds']} | {r['arm']:.4g} | "
+            f"{r['r0']:.4g} | {100 * r['rel']:+.1f}% | {r['p_one']:.2g} | {r['p_two']:.2g} | {r['holm']:.2g} | "
+            f"{r['bh']:.2g} |"
         )
     return "\n".join(lines) + "\n"
 
 
-# a row of the report's table: | task | arm | metric | step | seeds | arm | r0 | diff (rel%) | p1 | p2 [holm; bh] | mde |
-REPORT_ROW = re.compile(
-    r"^\| (\S+) \| \S+ rho=(\S+) \| (\w+) \| [^|]+ \| (\d+) \| (\S+) \| (\S+) \| \S+ \((\S+)%\) \| (\S+) \| "
-    r"(\S+) \[(\S+); (\S+)\] \|",
-    re.M,
-)
+def report_rows(text: str) -> dict[tuple[str, float, str], list[str]]:
+    """The report's two tables (returns: ``| task | arm | metric | step | ...``; the mechanism:
+    ``| task | arm | measure | ...``) as (task, rho, metric or measure) -> the cells from seeds on:
+    seeds, arm, radius 0, rel, p one, p two, Holm, BH."""
+    found, columns = {}, None
+    for line in text.splitlines():
+        if line.startswith(("| task | arm | metric |", "| task | arm | measure |")):
+            columns = line.split(" | ")[2]
+            continue
+        if columns is None or not line.startswith("| ") or line.startswith("|---"):
+            columns = None if not line.startswith("|") else columns
+            continue
+        cells = [c.strip() for c in line.strip("|").split(" | ")]
+        task, arm, name, rest = cells[0], cells[1], cells[2], cells[4:] if columns == "metric" else cells[3:]
+        seeds, value, value0, difference, p_one, p_two = rest[:6]
+        if p_two == "-":  # fewer than two pairs: no test
+            continue
+        rel = re.search(r"\((\S+)%\)", difference)
+        two, holm_, bh_ = re.fullmatch(r"(\S+) \[(\S+); (\S+)\]", p_two).groups()
+        found[(task, float(arm.split("rho=")[1]), name)] = [seeds, value, value0, rel[1] if rel else "", p_one, two, holm_, bh_]  # fmt: skip
+    return found
 
 
 def check(rows: list[dict], report: Path) -> list[str]:
     """Each report row against the recomputation, to the report's printed digits."""
-    found = {(m[0], float(m[1]), m[2]): m[3:] for m in REPORT_ROW.findall(report.read_text())}
+    found = report_rows(report.read_text())
     problems = []
     for r in rows:
-        key = (r["task"], r["rho"], r["metric"])
+        key = (r["task"], r["rho"], r.get("metric") or r["measure"])
         if key not in found:
             problems.append(f"{key}: not in {report}")
             continue
-        seeds, arm, r0, rel, p_one, p_two, holm_, bh_ = found.pop(key)
-        mine = (str(r["seeds"]), f"{r['arm']:.1f}", f"{r['r0']:.1f}", f"{100 * r['rel']:+.1f}",
+        theirs = found.pop(key)
+        value = "{:.1f}" if "metric" in r else "{:.4g}"
+        mine = (str(r["seeds"]), value.format(r["arm"]), value.format(r["r0"]), f"{100 * r['rel']:+.1f}",
                 f"{r['p_one']:.2g}", f"{r['p_two']:.2g}", f"{r['holm']:.2g}", f"{r['bh']:.2g}")  # fmt: skip
-        theirs = (seeds, arm, r0, rel, p_one, p_two, holm_, bh_)
         names = ("seeds", "arm", "radius 0", "rel", "p one", "p two", "Holm", "BH")
         # the last printed digit may round either way from numbers equal to float precision
         problems += [
             f"{key} {n}: report {b}, recomputed {a}"
             for n, a, b in zip(names, mine, theirs)
-            if a != b and not math.isclose(float(a), float(b), rel_tol=0.02, abs_tol=0.051 if n in ("arm", "radius 0", "rel") else 0)
+            if a != b and not math.isclose(float(a), float(b), rel_tol=0.02 if n.startswith(("p", "H", "B")) else 2e-3, abs_tol=0.051 if n in ("arm", "radius 0", "rel") and "metric" in r or n == "rel" else 0)
         ]  # fmt: skip
     problems += [f"{key}: in the report, not in the runs" for key in found]
     return problems

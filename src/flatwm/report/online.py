@@ -19,6 +19,7 @@ Definitions (printed with the section):
 
 from __future__ import annotations
 
+import json
 import math
 from collections import defaultdict
 from pathlib import Path
@@ -26,7 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from flatwm.report.load import RunRecord
+from flatwm.report.load import RunError, RunRecord, parse_file
+from flatwm.report.sections import DIAGNOSTICS, kept_diagnostics
 from flatwm.report.stats import (
     adjust_family,
     fisher_combined,
@@ -88,64 +90,146 @@ def seconds_per_step(runs: list[RunRecord]) -> float:
     return float(np.median([1 / s for s in speeds])) if speeds else math.nan
 
 
-def rows(records: list[RunRecord], sam_cost: float | None = None) -> list[dict[str, Any]]:
-    """One row per (task, arm with radius > 0, metric): the paired test against radius 0, its
-    smallest detectable difference, the two-tailed p adjusted over every row."""
+def _paired(values: list[tuple[float, float]], higher_is_better: bool) -> dict[str, Any]:
+    """The paired test of (arm, radius 0) pairs, one-tailed in the paper's direction (the arm higher,
+    or lower where ``higher_is_better`` is false), two-tailed beside it, and the smallest detectable
+    difference; empty for fewer than two pairs."""
+    values = [(a, b) for a, b in values if math.isfinite(a) and math.isfinite(b)]
+    if len(values) < 2:
+        return {"seeds": len(values)}
+    a, b = np.array([v[0] for v in values]), np.array([v[1] for v in values])
+    t, p_one = paired_t_test(a, b) if higher_is_better else paired_t_test(b, a)
+    return {
+        "seeds": len(values),
+        "treated": float(a.mean()),
+        "control": float(b.mean()),
+        "difference": float((a - b).mean()),
+        "rel": float((a - b).mean() / abs(b.mean())) if b.mean() else math.nan,
+        "t": t,
+        "p_one": p_one,
+        "p_two": two_tailed(t, p_one),
+        "mde": smallest_detectable_difference(a - b),
+    }
+
+
+def _arm_pairs(records: list[RunRecord]) -> list[tuple[str, Arm, list[RunRecord], list[tuple[RunRecord, RunRecord]]]]:
+    """Per task and arm with radius > 0 whose agent ran at radius 0 there: the task's runs and the
+    (arm, radius 0) runs paired by seed."""
     by_task: dict[str, dict[Arm, list[RunRecord]]] = defaultdict(lambda: defaultdict(list))
     for r in records:
         by_task[r.task][arm_of(r)].append(r)
     out = []
     for task, arms in sorted(by_task.items()):
-        steps = common_steps([r for runs in arms.values() for r in runs])
-        if not steps:
-            continue
-        last = steps[-1]
         for arm, runs in sorted(arms.items()):
             base_arm = (arm[0], "", 0.0)
             if arm[2] == 0 or base_arm not in arms:
                 continue
             base = {r.seed: r for r in arms[base_arm]}
             pairs = [(r, base[r.seed]) for r in sorted(runs, key=lambda r: r.seed) if r.seed in base]
-            cost = sam_cost if sam_cost is not None else seconds_per_step(runs) / seconds_per_step(arms[base_arm])
-            for metric in METRICS:
-                if metric == "final":
-                    values = [(a.evals[last], b.evals[last]) for a, b in pairs]
-                elif metric == "auc":
-                    values = [(auc(a, steps), auc(b, steps)) for a, b in pairs]
-                elif not cost > 0:
-                    values = []
-                elif metric == "final_equal_compute":
-                    values = [(return_at(a, last / cost), b.evals[last]) for a, b in pairs]
-                else:
-                    lo, hi = steps[0] * max(1.0, cost), last * min(1.0, cost)
-                    values = [
-                        (auc_at_compute(a, steps, cost, lo, hi), auc_at_compute(b, steps, 1.0, lo, hi))
-                        for a, b in pairs
-                    ]
-                values = [(a, b) for a, b in values if math.isfinite(a) and math.isfinite(b)]
-                row: dict[str, Any] = {
-                    "task": task,
-                    "arm": arm_label(arm),
-                    "rho": arm[2],
-                    "metric": metric,
-                    "step": last,
-                    "cost": cost if metric in EQUAL_COMPUTE else math.nan,
-                    "seeds": len(values),
-                }
-                if len(values) >= 2:
-                    a, b = np.array([v[0] for v in values]), np.array([v[1] for v in values])
-                    t, p_upper = paired_t_test(a, b)
-                    row |= {
-                        "treated": float(a.mean()),
-                        "control": float(b.mean()),
-                        "difference": float((a - b).mean()),
-                        "rel": float((a - b).mean() / abs(b.mean())) if b.mean() else math.nan,
-                        "t": t,
-                        "p_one": p_upper,
-                        "p_two": two_tailed(t, p_upper),
-                        "mde": smallest_detectable_difference(a - b),
-                    }
-                out.append(row)
+            out.append((task, arm, [r for rs in arms.values() for r in rs], pairs))
+    return out
+
+
+def return_rows(records: list[RunRecord], sam_cost: float | None = None) -> list[dict[str, Any]]:
+    """One row per (task, arm with radius > 0, metric of ``METRICS``): the paired test against
+    radius 0 (H1: the arm's return is higher) and its smallest detectable difference."""
+    out = []
+    for task, arm, task_runs, pairs in _arm_pairs(records):
+        steps = common_steps(task_runs)
+        if not steps:
+            continue
+        last = steps[-1]
+        runs, base_runs = [a for a, _ in pairs], [b for _, b in pairs]
+        cost = sam_cost if sam_cost is not None else seconds_per_step(runs) / seconds_per_step(base_runs)
+        for metric in METRICS:
+            if metric == "final":
+                values = [(a.evals[last], b.evals[last]) for a, b in pairs]
+            elif metric == "auc":
+                values = [(auc(a, steps), auc(b, steps)) for a, b in pairs]
+            elif not cost > 0:
+                values = []
+            elif metric == "final_equal_compute":
+                values = [(return_at(a, last / cost), b.evals[last]) for a, b in pairs]
+            else:
+                lo, hi = steps[0] * max(1.0, cost), last * min(1.0, cost)
+                values = [
+                    (auc_at_compute(a, steps, cost, lo, hi), auc_at_compute(b, steps, 1.0, lo, hi)) for a, b in pairs
+                ]
+            row = {
+                "task": task,
+                "arm": arm_label(arm),
+                "rho": arm[2],
+                "metric": metric,
+                "step": last,
+                "cost": cost if metric in EQUAL_COMPUTE else math.nan,
+            }
+            out.append(row | _paired(values, higher_is_better=True))
+    return out
+
+
+# (value_error.csv column, the measure's name): the value error with each episode's bias removed, and
+# |V - V-hat| at each episode's first state
+VALUE_ERRORS = (("centred_mae_states", "value error, bias removed"), ("abs_error", "abs(V - V-hat)"))
+
+
+def value_step(runs: list[RunRecord]) -> int | None:
+    """The last evaluation step at which every run has value errors."""
+    steps = [{int(v["step"]) for v in r.value_errors} for r in runs]
+    common = set.intersection(*steps) if steps else set()
+    return max(common) if common else None
+
+
+def mechanism(r: RunRecord, at_step: int | None) -> dict[str, float]:
+    """The run's measures of what SAM is claimed to improve, all lower-is-better: the value errors at
+    evaluation step ``at_step`` (mean over its episodes), and from each diagnosis (``flatwm
+    diagnose``: the end's ``diagnostics.json``, a kept checkpoint's ``diagnostics_<step>.json``) per
+    split the consistency loss, lambda_max, R1 at each radius measured and the open-loop latent
+    error at the longest horizon. Unreadable diagnoses are left out (the Hessian section names them)."""
+    out: dict[str, float] = {}
+    for key, name in VALUE_ERRORS:
+        errors = [v[key] for v in r.value_errors if int(v["step"]) == at_step and key in v]
+        if errors:
+            out[f"{name} @{at_step}"] = float(np.mean(errors))
+    for name in [*kept_diagnostics([r]), DIAGNOSTICS]:
+        path = r.run_dir / name
+        if not path.exists():
+            continue
+        try:
+            d = parse_file(path, lambda p: json.loads(p.read_text()))
+        except RunError:
+            continue
+        at = "end" if name == DIAGNOSTICS else name.removeprefix("diagnostics_").removesuffix(".json")
+        for split, m in sorted(d.get("splits", {}).items()):
+            for key, quantity in (("loss", "consistency loss"), ("lambda_max", "lambda_max")):
+                if key in m:  # a diagnosis from before a measure was added lacks it
+                    out[f"{split} {quantity} @{at}"] = m[key]
+            for radius, v in sorted(m.get("r1", {}).items(), key=lambda kv: float(kv[0])):
+                out[f"{split} R1 r={radius} @{at}"] = v
+            if latent := m.get("open_loop", {}).get("latent"):
+                out[f"{split} open-loop k={len(latent)} @{at}"] = latent[-1]
+    return out
+
+
+def mechanism_rows(records: list[RunRecord]) -> list[dict[str, Any]]:
+    """One row per (task, arm with radius > 0, measure of :func:`mechanism` that both runs of a pair
+    have): the paired test against radius 0, H1: the arm's is lower (the paper's claims: smaller
+    value error, flatter and more accurate dynamics)."""
+    out = []
+    for task, arm, task_runs, pairs in _arm_pairs(records):
+        at_step = value_step(task_runs)
+        measured = [(mechanism(a, at_step), mechanism(b, at_step)) for a, b in pairs]
+        names = list(dict.fromkeys(k for ma, mb in measured for k in ma if k in mb))
+        for name in names:
+            values = [(ma[name], mb[name]) for ma, mb in measured if name in ma and name in mb]
+            row = {"task": task, "arm": arm_label(arm), "rho": arm[2], "measure": name}
+            out.append(row | _paired(values, higher_is_better=False))
+    return out
+
+
+def rows(records: list[RunRecord], sam_cost: float | None = None) -> list[dict[str, Any]]:
+    """The section's tests: :func:`return_rows` then :func:`mechanism_rows`, with the two-tailed p
+    adjusted by Holm and Benjamini-Hochberg over all of them (one family: every test it reports)."""
+    out = return_rows(records, sam_cost) + mechanism_rows(records)
     adjust_family(out, "p_two")
     return out
 
@@ -167,6 +251,19 @@ def _fmt(x: float, digits: int = 3) -> str:
     return "-" if not math.isfinite(x) else f"{x:.{digits}g}"
 
 
+def _cells(r: dict[str, Any], value: str, difference: str) -> str:
+    """A test's cells from seeds on, each value with ``value``'s format, the difference with ``difference``'s."""
+    if "p_two" not in r:
+        return f"{r['seeds']} | - | - | - | - | - | - |"
+    rel_mde = r["mde"] / abs(r["control"]) if r["control"] else math.nan
+    return (
+        f"{r['seeds']} | {value.format(r['treated'])} | {value.format(r['control'])} | "
+        f"{difference.format(r['difference'])} ({100 * r['rel']:+.1f}%) | {_fmt(r['p_one'], 2)} | "
+        f"{_fmt(r['p_two'], 2)} [{_fmt(r['p_two_holm'], 2)}; {_fmt(r['p_two_bh'], 2)}] | "
+        f"{value.format(r['mde'])} ({100 * rel_mde:.0f}%) |"
+    )
+
+
 def section(records: list[RunRecord], out: Path | None, paper_gains: list[float], sam_cost: float | None = None) -> str:
     """The markdown section (empty when no task has an arm beside radius 0) and its figure."""
     table = rows(records, sam_cost)
@@ -174,6 +271,7 @@ def section(records: list[RunRecord], out: Path | None, paper_gains: list[float]
         return ""
     tested = [r for r in table if "p_two" in r]
     counts = [sum(r[k] < 0.05 for r in tested) for k in ("p_two", "p_two_bh", "p_two_holm")]
+    returns, measures = [r for r in table if "metric" in r], [r for r in table if "measure" in r]
     lines = [
         "## Each SAM arm against radius 0",
         "",
@@ -189,31 +287,39 @@ def section(records: list[RunRecord], out: Path | None, paper_gains: list[float]
             if sam_cost is not None
             else "(medians over runs of whole runs' wall time: noisy on a shared machine)"
         )
-        + ". rel: the mean paired difference over radius 0's mean. p (one-tailed): the paired t-test against H1: "
-        "the arm is higher (the paper's test); two-tailed p beside it, adjusted by Holm and by Benjamini-Hochberg "
-        "over every test of this section. MDE: the smallest true difference a one-tailed paired t-test at 5% "
+        + ". rel: the mean paired difference over radius 0's mean. p (one-tailed): the paired t-test in the "
+        "paper's direction (returns: H1 the arm is higher; the mechanism's measures: H1 the arm is lower); "
+        "two-tailed p beside it, adjusted by Holm and by Benjamini-Hochberg over every test of this section, "
+        "returns and mechanism together. MDE: the smallest true difference a one-tailed paired t-test at 5% "
         "detects with 80% power, given the observed paired spread.",
         "",
-        f"{len(tested)} tests: {counts[0]} with two-tailed p < 0.05, {counts[1]} survive BH, {counts[2]} survive Holm.",
+        f"{len(tested)} tests ({sum('metric' in r for r in tested)} of returns, "
+        f"{sum('measure' in r for r in tested)} of the mechanism): {counts[0]} with two-tailed p < 0.05, "
+        f"{counts[1]} survive BH, {counts[2]} survive Holm.",
         "",
         "| task | arm | metric | step | seeds | arm | radius 0 | difference (rel) | p one-tailed | p two-tailed [Holm; BH] | MDE (rel) |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for r in table:
-        if "p_two" not in r:
-            lines.append(
-                f"| {r['task']} | {r['arm']} | {r['metric']} | {r['step']} | {r['seeds']} | - | - | - | - | - | - |"
-            )
-            continue
-        rel_mde = r["mde"] / abs(r["control"]) if r["control"] else math.nan
+    for r in returns:
         step = f"{r['step']}" + (f" (cost {r['cost']:.2f})" if math.isfinite(r["cost"]) else "")
-        lines.append(
-            f"| {r['task']} | {r['arm']} | {r['metric']} | {step} | {r['seeds']} | {r['treated']:.1f} | "
-            f"{r['control']:.1f} | {r['difference']:+.1f} ({100 * r['rel']:+.1f}%) | {_fmt(r['p_one'], 2)} | "
-            f"{_fmt(r['p_two'], 2)} [{_fmt(r['p_two_holm'], 2)}; {_fmt(r['p_two_bh'], 2)}] | "
-            f"{r['mde']:.1f} ({100 * rel_mde:.0f}%) |"
-        )
-    fisher = fisher_rows(table)
+        lines.append(f"| {r['task']} | {r['arm']} | {r['metric']} | {step} | " + _cells(r, "{:.1f}", "{:+.1f}"))
+    if measures:
+        lines += [
+            "",
+            "**The mechanism**, lower is the paper's direction for each (H1: the arm's is lower). *value error, bias "
+            "removed @N*: the mean over evaluation episodes at step N (the last every run of the task reached) of "
+            "mean abs(e - mean e) along the episode, e = V-hat(s_t) - G_t; *abs(V - V-hat) @N*: at each episode's "
+            "first state. From `flatwm diagnose`, per split and diagnosed checkpoint (@5000: the kept "
+            "checkpoint_5000; @end: the last): *consistency loss* the split's whole loss, *lambda_max* its top "
+            "Hessian eigenvalue, *R1 r=x* its first-order sharpness at radius x (the same radii for every arm), "
+            "*open-loop k=K* the latent error K steps ahead (the tables below define each).",
+            "",
+            "| task | arm | measure | seeds | arm | radius 0 | difference (rel) | p one-tailed | p two-tailed [Holm; BH] | MDE (rel) |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in measures:
+            lines.append(f"| {r['task']} | {r['arm']} | {r['measure']} | " + _cells(r, "{:.4g}", "{:+.3g}"))
+    fisher = fisher_rows(returns)
     if fisher:
         lines += ["", "Fisher's combination of the one-tailed p over tasks, per arm and metric:", ""]
         lines += ["| arm | metric | tasks | X² | p |", "|---|---|---|---|---|"]
@@ -221,7 +327,7 @@ def section(records: list[RunRecord], out: Path | None, paper_gains: list[float]
             f"| {f['arm']} | {f['metric']} | {f['tasks']} | {f['chi2']:.2f} | {_fmt(f['p'], 2)} |" for f in fisher
         ]
     if paper_gains:
-        finals = [r["mde"] / abs(r["control"]) for r in tested if r["metric"] == "final" and r["control"]]
+        finals = [r["mde"] / abs(r["control"]) for r in tested if r.get("metric") == "final" and r["control"]]
         lines += [
             "",
             f"**Power.** The paper's claimed improvements of the final return (its DMC table: TD-MPC2 + SAM over "

@@ -94,36 +94,46 @@ def return_vs_radius(rows: list[dict], path: Path) -> Path:
 
 
 def value_error_figure(records: list[RunRecord], path: Path) -> Path:
-    """Left: V-hat(s0) against the discounted return collected, at each run's last evaluation.
-    Right: mean |V - V-hat| over training per task and method."""
+    """Per task (a column): V-hat(s0) against the discounted return collected at each run's last
+    evaluation, then each value-error measure over training, per arm (method and radius, never
+    pooled) its mean over runs ± SEM at the evaluation steps all its runs reached."""
     plt = _pyplot()
-    fig, (scatter, curve) = plt.subplots(1, 2, figsize=(9, 3.4))
-    groups: dict[tuple[str, str], list[RunRecord]] = defaultdict(list)
-    for r in records:
-        groups[(r.task, r.method)].append(r)
-    for (task, method), runs in sorted(groups.items()):
-        label = f"{task} {method}"
-        last = [
-            (v["v_mc"], v["v_hat"])
-            for r in runs
-            for v in r.value_errors
-            if v["step"] == max(w["step"] for w in r.value_errors)
-        ]
-        if last:
-            mc, hat = zip(*last)
-            scatter.scatter(mc, hat, s=12, label=label)
-        steps = sorted(set.intersection(*({v["step"] for v in r.value_errors} for r in runs)))
-        if steps:
-            err = [np.mean([v["abs_error"] for r in runs for v in r.value_errors if v["step"] == s]) for s in steps]
-            curve.plot(steps, err, marker=".", label=label)
-    lims = scatter.get_xlim()
-    scatter.plot(lims, lims, color="gray", linewidth=0.8)
-    scatter.set_xlabel("discounted return collected (V)")
-    scatter.set_ylabel("value predicted at s0 (V-hat)")
-    curve.set_xlabel("environment steps")
-    curve.set_ylabel("mean |V - V-hat|")
-    for ax in (scatter, curve):
-        ax.legend(fontsize=7)
+    tasks = sorted({r.task for r in records})
+    measures = [(k, n) for k, n in (("abs_error", "|V - V-hat| at s0"), ("centred_mae_states", "bias removed"))]
+    measures = [(k, n) for k, n in measures if any(k in v for r in records for v in r.value_errors)]
+    fig, axes = plt.subplots(
+        1 + len(measures), len(tasks), figsize=(4.2 * len(tasks), 3.0 * (1 + len(measures))), squeeze=False
+    )
+    for col, task in enumerate(tasks):
+        groups: dict[tuple[str, float], list[RunRecord]] = defaultdict(list)
+        for r in records:
+            if r.task == task:
+                groups[(r.method, float(r.sam.get("rho") or 0.0))].append(r)
+        scatter = axes[0][col]
+        for i, ((method, rho), runs) in enumerate(sorted(groups.items())):
+            label, colour = (method if rho == 0 else f"{method} rho={rho:g}"), f"C{i}"
+            last = [(v["v_mc"], v["v_hat"]) for r in runs for v in r.value_errors if v["step"] == max(w["step"] for w in r.value_errors)]  # fmt: skip
+            if last:
+                mc, hat = zip(*last)
+                scatter.scatter(mc, hat, s=12, color=colour, label=label)
+            for ax, (key, name) in zip(axes[1:, col], measures):
+                steps = sorted(set.intersection(*({v["step"] for v in r.value_errors if key in v} for r in runs)))
+                if not steps:
+                    continue
+                per_run = np.array([[np.mean([v[key] for v in r.value_errors if v["step"] == s]) for s in steps] for r in runs])  # fmt: skip
+                mean = per_run.mean(0)
+                band = np.array([sem(per_run[:, j]) for j in range(len(steps))]) if len(runs) > 1 else 0 * mean
+                ax.plot(steps, mean, marker=".", color=colour, label=f"{label} ({len(runs)} runs)")
+                ax.fill_between(steps, mean - band, mean + band, color=colour, alpha=0.25)
+                ax.set_xlabel("environment steps")
+                ax.set_ylabel(f"value error, {name}")
+        (x0, x1), (y0, y1) = scatter.get_xlim(), scatter.get_ylim()
+        scatter.plot([min(x0, y0), max(x1, y1)], [min(x0, y0), max(x1, y1)], color="gray", linewidth=0.8)
+        scatter.set_title(task)
+        scatter.set_xlabel("discounted return collected (V)")
+        scatter.set_ylabel("value predicted at s0 (V-hat)")
+        for ax in axes[:, col]:
+            ax.legend(fontsize=7)
     fig.tight_layout()
     files.save_figure(fig, path)
     plt.close(fig)

@@ -478,23 +478,28 @@ def value_error_section(
     if not with_values:
         return ""
     lines = ["## Value error", ""]
-    groups: dict[tuple[str, str], list[RunRecord]] = defaultdict(list)
+    groups: dict[tuple[str, str, float], list[RunRecord]] = defaultdict(list)
     for r in with_values:
-        groups[(r.task, r.method)].append(r)
+        groups[(r.task, r.method, float(r.sam.get("rho") or 0.0))].append(r)  # radii never pooled
     for key, name, what in VALUE_MEASURES:
         if not any(key in v for r in with_values for v in r.value_errors):
             continue
-        lines += [f"**{what}**", "", "| task | method | step | runs | mean ± SEM over runs |", "|---|---|---|---|---|"]
+        lines += [
+            f"**{what}**",
+            "",
+            "| task | method | rho | step | runs | mean ± SEM over runs |",
+            "|---|---|---|---|---|---|",
+        ]
         paired: dict[tuple[str, str, float], dict[int, float]] = defaultdict(dict)
-        for (task, method), runs in sorted(groups.items()):
+        for (task, method, rho), runs in sorted(groups.items()):
             steps = set.intersection(*({int(v["step"]) for v in r.value_errors if key in v} for r in runs))
             if not steps:
                 continue
             at = max(steps)
             per_run = [float(np.mean([v[key] for v in r.value_errors if int(v["step"]) == at])) for r in runs]
-            lines.append(f"| {task} | {method} | {at} | {len(runs)} | {_spread(per_run)} |")
+            lines.append(f"| {task} | {method} | {rho:g} | {at} | {len(runs)} | {_spread(per_run)} |")
             for r, e in zip(runs, per_run):
-                paired[(task, method, float(r.sam.get("rho") or 0.0))][r.seed] = e
+                paired[(task, method, rho)][r.seed] = e
         lines += _paired_table(
             paired_rows(paired, treated, control, lower_is_better=True),
             treated,
