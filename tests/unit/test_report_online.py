@@ -179,3 +179,68 @@ def test_the_mechanism_is_tested_in_the_papers_direction_in_one_family_and_recom
     (tmp_path / "report.md").write_text(text.replace(cell, cell.replace("| 3 |", "| 2 |"), 1))
     done = subprocess.run(check, capture_output=True, text=True, timeout=120)
     assert done.returncode == 1 and "'common open-loop k=16 @500') seeds: report 2, recomputed 3" in done.stderr
+
+
+def _check(root: Path, cost: float, report: Path) -> subprocess.CompletedProcess[str]:
+    script = Path(__file__).parents[2] / "docs" / "results" / "online-cpu" / "check_returns.py"
+    command = [sys.executable, str(script), str(root), "--sam-cost", str(cost), "--report", str(report)]
+    return subprocess.run(command, capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.parametrize("cost", [2.0, 0.8])
+def test_equal_compute_windows_nan_and_missing_measures_agree_with_the_recomputation(
+    tmp_path: Path, cost: float
+) -> None:
+    """Evaluations from step 500 on, a SAM step dearer (window [1000, 2000]) or cheaper ([500, 1600])
+    than a plain one: the AUC at equal compute against a dense numerical integral; a NaN diagnosis and
+    a measure one seed lacks drop that pair, in the report and in check_returns.py alike."""
+    steps = (500, 1000, 1500, 2000)
+    curves = {}
+    for seed in (1, 2, 3):
+        for rho, curve in (
+            (0.0, (10, 20 + seed, 40 + 2 * seed, 60 + seed)),
+            (1e-2, (12, 25 + seed, 38 + 3 * seed, 70 - seed)),
+        ):
+            d = tmp_path / f"{rho}-{seed}"
+            d.mkdir()
+            sam = {"rho": rho, "target": "dynamics"}
+            (d / "config.json").write_text(json.dumps({"agent": "tdmpc2", "task": "dmc/walker-walk", "seed": seed, "steps": 2000, "sam": sam}))  # fmt: skip
+            (d / "eval.csv").write_text("step,episode_reward\n" + "".join(f"{s},{v}\n" for s, v in zip(steps, curve)))
+            (d / "train.csv").write_text("step,steps_per_second\n2000,10\n")
+            lam = (2.0 + seed) * (0.5 if rho else 1.0) + 0.1 * seed**2
+            _diagnose(d, math.nan if (rho, seed) == (1e-2, 2) else lam)
+            if (rho, seed) == (0.0, 3):
+                diagnosis = json.loads((d / "diagnostics.json").read_text())
+                del diagnosis["splits"]["train"]["r1"]
+                (d / "diagnostics.json").write_text(json.dumps(diagnosis))
+            curves[(rho, seed)] = curve
+    records = load_runs([tmp_path])
+    table = rows(records, sam_cost=cost)
+
+    def dense_mean(curve: tuple, lo: float, hi: float) -> float:
+        x = np.linspace(lo, hi, 200_001)
+        return float(np.interp(x, steps, curve).mean())
+
+    lo, hi = 500 * max(1.0, cost), 2000 * min(1.0, cost)
+    arm = [dense_mean(curves[(1e-2, s)], lo / cost, hi / cost) for s in (1, 2, 3)]
+    base = [dense_mean(curves[(0.0, s)], lo, hi) for s in (1, 2, 3)]
+    row = next(r for r in table if r.get("metric") == "auc_equal_compute")
+    assert row["treated"] == pytest.approx(np.mean(arm), rel=1e-6)
+    assert row["control"] == pytest.approx(np.mean(base), rel=1e-6)
+    final = next(r for r in table if r.get("metric") == "final_equal_compute")
+    if cost < 1:  # the arm's step 2000 / 0.8 lies past its last evaluation: no test
+        assert "p_two" not in final and final["seeds"] == 0
+    lam_row = next(r for r in table if r.get("measure") == "train lambda_max @end")
+    r1_row = next(r for r in table if r.get("measure") == "train R1 r=0.01 @end")
+    assert lam_row["seeds"] == 2  # seed 2's diagnosis is NaN
+    assert r1_row["seeds"] == 1 and "p_two" not in r1_row  # and seed 3's radius 0 has no R1: one pair, no test
+    text = section(records, None, [], sam_cost=cost)
+    (tmp_path / "report.md").write_text(text)
+    done = _check(tmp_path, cost, tmp_path / "report.md")
+    assert done.returncode == 0 and "0 mismatches" in done.stdout, done.stdout + done.stderr
+
+
+def test_two_runs_of_one_arm_with_one_seed_are_refused(records: list, tmp_path: Path) -> None:
+    run(tmp_path / "again", "dmc/walker-walk", 1e-2, 2, (1.0, 2.0, 3.0))
+    with pytest.raises(ValueError, match=r"dmc/walker-walk tdmpc2_sam\[dynamics\] rho=0.01: several runs share a seed"):
+        rows(records + load_runs([tmp_path / "again"]))

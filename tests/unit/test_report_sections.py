@@ -143,6 +143,8 @@ def test_hessian_value_error_and_overhead(runs: Path, tmp_path: Path) -> None:
     text = value_error_section(records, tmp_path)
     # per run at step 1000: mean(seed, 3 seed) = 2 seed -> runs 2 and 4
     assert f"| dmc/humanoid-run | tdmpc2 | 0 | 1000 | 2 | 3.000 ± {sem([2.0, 4.0]):.3f} |" in text
+    for rho in ("0.001", "5e-07"):  # each radius its own row of its own two runs, never pooled into four
+        assert f"| dmc/humanoid-run | tdmpc2_sam | {rho} | 1000 | 2 | 3.000 ± {sem([2.0, 4.0]):.3f} |" in text
     assert (tmp_path / "value_error.png").stat().st_size > 0
     # every method's error is 2 * seed: paired by seed, SAM ties the baseline on every seed
     assert "abs(V - V-hat) at each method's last common evaluation step, tdmpc2_sam against tdmpc2" in text
@@ -150,7 +152,7 @@ def test_hessian_value_error_and_overhead(runs: Path, tmp_path: Path) -> None:
     # the error along episodes with the bias removed: half the baseline's on every seed
     assert "**mean abs(e - mean e) along each episode, e = V-hat(s_t) - G_t" in text
     assert f"| dmc/humanoid-run | tdmpc2 | 0 | 1000 | 2 | 1.500 ± {sem([1.0, 2.0]):.3f} |" in text
-    assert "mean abs(e - mean e) along episodes at each method's last common evaluation step" in text
+    assert "value error, bias removed at each method's last common evaluation step" in text
     text = overhead_section(records, "tdmpc2_sam", "tdmpc2")
     assert "| dmc/humanoid-run | 0.1000 | 0.1250 | 1.25x |" in text
     # a run that stopped short of its budget has not paid its share of updates: it is left out

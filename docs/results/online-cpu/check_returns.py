@@ -44,13 +44,22 @@ from scipy import stats
 METRICS = ("final", "auc", "final_equal_compute", "auc_equal_compute")
 
 
-def load(root: Path, seeds: set[int] | None = None) -> dict[str, dict[float, dict[int, Path]]]:
-    """task -> rho -> seed -> run directory, of ``seeds`` (all where None)."""
-    runs: dict[str, dict[float, dict[int, Path]]] = defaultdict(lambda: defaultdict(dict))
+# an arm: (agent, SAM target, rho); radius 0 is (agent, "", 0.0), as the report labels them
+Arm = tuple[str, str, float]
+
+
+def load(root: Path, seeds: set[int] | None = None) -> dict[str, dict[Arm, dict[int, Path]]]:
+    """task -> arm -> seed -> run directory, of ``seeds`` (all where None)."""
+    runs: dict[str, dict[Arm, dict[int, Path]]] = defaultdict(lambda: defaultdict(dict))
     for path in sorted(root.rglob("eval.csv")):
         config = json.loads((path.parent / "config.json").read_text())
+        sam = config.get("sam") or {}
+        rho = float(sam.get("rho") or 0.0)
+        arm = (config["agent"], str(sam.get("target", "")) if rho else "", rho)
         if seeds is None or int(config["seed"]) in seeds:
-            runs[config["task"]][float(config["sam"]["rho"])][int(config["seed"])] = path.parent
+            if int(config["seed"]) in runs[config["task"]][arm]:
+                sys.exit(f"{path.parent}: a second run of {arm} seed {config['seed']}")
+            runs[config["task"]][arm][int(config["seed"])] = path.parent
     return runs
 
 
@@ -67,36 +76,49 @@ def value_errors(run: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
-def measures(run: Path, at_step: int | None) -> dict[str, float]:
-    """The mechanism's measures of one run, named as the report names them."""
+def measures(run: Path, at_step: int | None) -> dict[str, tuple[float, object]]:
+    """The mechanism's measures of one run, named as the report names them, each with the step it
+    was measured at (a pair is compared only at one step)."""
     out = {}
     rows = [r for r in value_errors(run) if at_step is not None and int(r["step"]) == at_step]
     for column, name in (("centred_mae_states", "value error, bias removed"), ("abs_error", "abs(V - V-hat)")):
         values = [float(r[column]) for r in rows if r.get(column)]
         if values:
-            out[f"{name} @{at_step}"] = sum(values) / len(values)
+            out[f"{name} @{at_step}"] = sum(values) / len(values), at_step
     for path in run.glob("diagnostics*.json"):
-        kept = re.fullmatch(r"diagnostics(?:_(\d+))?\.json", path.name)
+        kept = re.fullmatch(r"diagnostics(?:_([1-9]\d*|0))?\.json", path.name)  # the report's names only
         if kept is None:
             continue
         at = kept[1] or "end"
-        for split, m in json.loads(path.read_text()).get("splits", {}).items():
-            out |= {
-                f"{split} {q} @{at}": m[k]
-                for k, q in (("loss", "consistency loss"), ("lambda_max", "lambda_max"))
-                if k in m
-            }
-            out |= {f"{split} R1 r={radius} @{at}": v for radius, v in m.get("r1", {}).items()}
+        try:
+            diagnosis = json.loads(path.read_text())
+        except (OSError, ValueError):  # unreadable: the report leaves it out too
+            continue
+        step = diagnosis.get("step")
+        for split, m in diagnosis.get("splits", {}).items():
+            for key, quantity in (("loss", "consistency loss"), ("lambda_max", "lambda_max")):
+                if key in m:
+                    out[f"{split} {quantity} @{at}"] = m[key], step
+            out |= {f"{split} R1 r={radius} @{at}": (v, step) for radius, v in m.get("r1", {}).items()}
             latent = m.get("open_loop", {}).get("latent") or []
             if latent:
-                out[f"{split} open-loop k={len(latent)} @{at}"] = latent[-1]
+                out[f"{split} open-loop k={len(latent)} @{at}"] = latent[-1], step
     return out
 
 
 def mean_over(curve: dict[int, float], steps: list[int], lo: float, hi: float) -> float:
-    """The mean of the curve, linear between its returns at ``steps``, over steps [lo, hi]."""
+    """The mean of the curve, linear between its returns at ``steps``, over steps [lo, hi]
+    (NaN where that is not inside them)."""
+    if not steps[0] <= lo < hi <= steps[-1]:
+        return math.nan
     x = [lo] + [s for s in steps if lo < s < hi] + [hi]
     return float(np.trapezoid(np.interp(x, steps, [curve[s] for s in steps]), x) / (hi - lo))
+
+
+def read_at(curve: dict[int, float], step: float) -> float:
+    """The return at ``step``, linear between evaluations (NaN outside them)."""
+    x = sorted(curve)
+    return float(np.interp(step, x, [curve[s] for s in x])) if x[0] <= step <= x[-1] else math.nan
 
 
 def holm(p: list[float]) -> list[float]:
@@ -117,55 +139,63 @@ def bh(p: list[float]) -> list[float]:
     return out.tolist()
 
 
-def paired(task: str, rho: float, values: list[tuple[float, float]], higher: bool) -> dict:
+def paired(values: list[tuple[float, float]], higher: bool) -> dict | None:
+    """The test of the finite pairs; None for fewer than two."""
+    values = [(a, b) for a, b in values if math.isfinite(a) and math.isfinite(b)]
+    if len(values) < 2:
+        return None
     x, x0 = np.array(values).T
+    d = x - x0
     return {
-        "task": task, "rho": rho, "seeds": len(values), "arm": x.mean(), "r0": x0.mean(),
-        "rel": (x - x0).mean() / abs(x0.mean()) if x0.mean() else math.nan,
+        "seeds": len(values), "arm": x.mean(), "r0": x0.mean(), "difference": d.mean(),
+        "rel": d.mean() / abs(x0.mean()) if x0.mean() else math.nan,
         # every pair tied: scipy's p is NaN, the report's 1 (no evidence either way)
         "p_one": np.nan_to_num(stats.ttest_rel(x, x0, alternative="greater" if higher else "less").pvalue, nan=1.0),
         "p_two": np.nan_to_num(stats.ttest_rel(x, x0).pvalue, nan=1.0),
+        # the smallest true difference a one-tailed 5% test detects with 80% power at this spread
+        "mde": (stats.t.ppf(0.95, len(d) - 1) + stats.t.ppf(0.8, len(d) - 1)) * d.std(ddof=1) / math.sqrt(len(d)),
     }  # fmt: skip
+
+
+def label(arm: Arm) -> str:
+    return f"{arm[0]}_sam[{arm[1]}] rho={arm[2]:g}"
 
 
 def tests(root: Path, cost: float, seeds: set[int] | None = None) -> list[dict]:
     rows = []
     for task, arms in sorted(load(root, seeds).items()):
-        curves = {rho: {seed: returns(run) for seed, run in by_seed.items()} for rho, by_seed in arms.items()}
+        curves = {arm: {seed: returns(run) for seed, run in by_seed.items()} for arm, by_seed in arms.items()}
         steps = sorted(set.intersection(*(set(e) for seeds in curves.values() for e in seeds.values())))
-        if 0.0 not in arms or not steps:
-            continue
-        last = steps[-1]
         valued = [{int(r["step"]) for r in value_errors(run)} for by_seed in arms.values() for run in by_seed.values()]
         at_step = max(set.intersection(*valued), default=None)
-        for rho, by_seed in sorted(curves.items()):
-            if rho == 0:
+        for arm, by_seed in sorted(curves.items()):
+            base = (arm[0], "", 0.0)
+            if arm[2] == 0 or base not in arms or not steps:
                 continue
-            pairs = [(by_seed[s], curves[0.0][s]) for s in sorted(by_seed) if s in curves[0.0]]
+            first, last = steps[0], steps[-1]
+            pairs = [(by_seed[s], curves[base][s]) for s in sorted(by_seed) if s in curves[base]]
+            lo, hi = first * max(1.0, cost), last * min(1.0, cost)
             for metric in METRICS:
                 if metric == "final":
                     values = [(a[last], b[last]) for a, b in pairs]
                 elif metric == "auc":
-                    values = [(np.trapezoid([a[s] for s in steps], steps) / (last - steps[0]),
-                               np.trapezoid([b[s] for s in steps], steps) / (last - steps[0])) for a, b in pairs]  # fmt: skip
+                    values = [(mean_over(a, steps, first, last), mean_over(b, steps, first, last)) for a, b in pairs]
                 elif metric == "final_equal_compute":
-                    values = [
-                        (float(np.interp(last / cost, sorted(a), [a[s] for s in sorted(a)])), b[last]) for a, b in pairs
-                    ]
+                    values = [(read_at(a, last / cost), b[last]) for a, b in pairs]
                 else:
-                    lo, hi = steps[0] * max(1.0, cost), last * min(1.0, cost)
                     values = [
                         (mean_over(a, steps, lo / cost, hi / cost), mean_over(b, steps, lo, hi)) for a, b in pairs
                     ]
-                if len(values) >= 2:
-                    rows.append(paired(task, rho, values, higher=True) | {"metric": metric})
-            seeds_both = [s for s in sorted(by_seed) if s in arms[0.0]]
-            mine = {s: (measures(arms[rho][s], at_step), measures(arms[0.0][s], at_step)) for s in seeds_both}
-            names = sorted({k for a, b in mine.values() for k in a if k in b})
-            for name in names:
-                values = [(a[name], b[name]) for a, b in mine.values() if name in a and name in b]
-                if len(values) >= 2:
-                    rows.append(paired(task, rho, values, higher=False) | {"measure": name})
+                if test := paired(values, higher=True):
+                    rows.append({"task": task, "label": label(arm), "name": metric, "metric": True} | test)
+            both = [s for s in sorted(by_seed) if s in arms[base]]
+            mine = [(measures(arms[arm][s], at_step), measures(arms[base][s], at_step)) for s in both]
+            for name in sorted({k for a, b in mine for k in a if k in b}):
+                values = [
+                    (a[name][0], b[name][0]) for a, b in mine if name in a and name in b and a[name][1] == b[name][1]
+                ]
+                if test := paired(values, higher=False):
+                    rows.append({"task": task, "label": label(arm), "name": name, "metric": False} | test)
     for key, adjust in (("holm", holm), ("bh", bh)):
         for r, q in zip(rows, adjust([r["p_two"] for r in rows])):
             r[key] = q
@@ -174,22 +204,24 @@ def tests(root: Path, cost: float, seeds: set[int] | None = None) -> list[dict]:
 
 def table(rows: list[dict]) -> str:
     lines = [
-        "| task | rho | test | seeds | arm | radius 0 | rel | p one-tailed | p two-tailed | Holm | BH |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| task | arm | test | seeds | arm | radius 0 | rel | p one-tailed | p two-tailed | Holm | BH | MDE |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['task']} | {r['rho']:g} | {r.get('metric') or r['measure']} | {r['seeds']} | {r['arm']:.4g} | "
-            f"{r['r0']:.4g} | {100 * r['rel']:+.1f}% | {r['p_one']:.2g} | {r['p_two']:.2g} | {r['holm']:.2g} | "
-            f"{r['bh']:.2g} |"
+            f"| {r['task']} | {r['label']} | {r['name']} | {r['seeds']} | {r['arm']:.4g} | {r['r0']:.4g} | "
+            f"{100 * r['rel']:+.1f}% | {r['p_one']:.2g} | {r['p_two']:.2g} | {r['holm']:.2g} | {r['bh']:.2g} | "
+            f"{r['mde']:.4g} |"
         )
     return "\n".join(lines) + "\n"
 
 
-def report_rows(text: str) -> dict[tuple[str, float, str], list[str]]:
+CELLS = ("seeds", "arm", "radius 0", "difference", "rel", "p one", "p two", "Holm", "BH", "MDE")
+
+
+def report_rows(text: str) -> dict[tuple[str, str, str], list[str]]:
     """The report's two tables (returns: ``| task | arm | metric | step | ...``; the mechanism:
-    ``| task | arm | measure | ...``) as (task, rho, metric or measure) -> the cells from seeds on:
-    seeds, arm, radius 0, rel, p one, p two, Holm, BH."""
+    ``| task | arm | measure | ...``) as (task, arm label, metric or measure) -> the cells ``CELLS``."""
     found, columns = {}, None
     for line in text.splitlines():
         if line.startswith(("| task | arm | metric |", "| task | arm | measure |")):
@@ -198,14 +230,14 @@ def report_rows(text: str) -> dict[tuple[str, float, str], list[str]]:
         if columns is None or not line.startswith("| ") or line.startswith("|---"):
             columns = None if not line.startswith("|") else columns
             continue
-        cells = [c.strip() for c in line.strip("|").split(" | ")]
+        cells = [c.strip() for c in line.strip().strip("|").split(" | ")]
         task, arm, name, rest = cells[0], cells[1], cells[2], cells[4:] if columns == "metric" else cells[3:]
-        seeds, value, value0, difference, p_one, p_two = rest[:6]
+        seeds, value, value0, difference, p_one, p_two, mde = rest[:7]
         if p_two == "-":  # fewer than two pairs: no test
             continue
-        rel = re.search(r"\((\S+)%\)", difference)
+        diff, rel = re.fullmatch(r"(\S+) \((\S+)%\)", difference).groups()
         two, holm_, bh_ = re.fullmatch(r"(\S+) \[(\S+); (\S+)\]", p_two).groups()
-        found[(task, float(arm.split("rho=")[1]), name)] = [seeds, value, value0, rel[1] if rel else "", p_one, two, holm_, bh_]  # fmt: skip
+        found[(task, arm, name)] = [seeds, value, value0, diff, rel, p_one, two, holm_, bh_, mde.split(" (")[0]]
     return found
 
 
@@ -214,21 +246,20 @@ def check(rows: list[dict], report: Path) -> list[str]:
     found = report_rows(report.read_text())
     problems = []
     for r in rows:
-        key = (r["task"], r["rho"], r.get("metric") or r["measure"])
+        key = (r["task"], r["label"], r["name"])
         if key not in found:
             problems.append(f"{key}: not in {report}")
             continue
         theirs = found.pop(key)
-        value = "{:.1f}" if "metric" in r else "{:.4g}"
-        mine = (str(r["seeds"]), value.format(r["arm"]), value.format(r["r0"]), f"{100 * r['rel']:+.1f}",
-                f"{r['p_one']:.2g}", f"{r['p_two']:.2g}", f"{r['holm']:.2g}", f"{r['bh']:.2g}")  # fmt: skip
-        names = ("seeds", "arm", "radius 0", "rel", "p one", "p two", "Holm", "BH")
-        # the last printed digit may round either way from numbers equal to float precision
-        problems += [
-            f"{key} {n}: report {b}, recomputed {a}"
-            for n, a, b in zip(names, mine, theirs)
-            if a != b and not math.isclose(float(a), float(b), rel_tol=0.02 if n.startswith(("p", "H", "B")) else 2e-3, abs_tol=0.051 if n in ("arm", "radius 0", "rel") and "metric" in r or n == "rel" else 0)
-        ]  # fmt: skip
+        value, diff = ("{:.1f}", "{:+.1f}") if r["metric"] else ("{:.4g}", "{:+.3g}")
+        mine = (str(r["seeds"]), value.format(r["arm"]), value.format(r["r0"]), diff.format(r["difference"]),
+                f"{100 * r['rel']:+.1f}", f"{r['p_one']:.2g}", f"{r['p_two']:.2g}", f"{r['holm']:.2g}",
+                f"{r['bh']:.2g}", value.format(r["mde"]))  # fmt: skip
+        for n, a, b in zip(CELLS, mine, theirs):
+            # the last printed digit may round either way from numbers equal to float precision
+            one_decimal = n == "rel" or (r["metric"] and n in ("arm", "radius 0", "difference", "MDE"))
+            if a != b and not math.isclose(float(a), float(b), rel_tol=0.02 if n.startswith(("p", "H", "B")) else 2e-3, abs_tol=0.051 if one_decimal else 0):  # fmt: skip
+                problems.append(f"{key} {n}: report {b}, recomputed {a}")
     problems += [f"{key}: in the report, not in the runs" for key in found]
     return problems
 

@@ -19,7 +19,6 @@ Definitions (printed with the section):
 
 from __future__ import annotations
 
-import json
 import math
 from collections import defaultdict
 from pathlib import Path
@@ -27,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from flatwm.report.load import RunError, RunRecord, parse_file
-from flatwm.report.sections import DIAGNOSTICS, kept_diagnostics
+from flatwm.report.load import RunError, RunRecord
+from flatwm.report.sections import DIAGNOSTICS, VALUE_MEASURES, kept_diagnostics, read_diagnosis
 from flatwm.report.stats import (
     adjust_family,
     fisher_combined,
@@ -124,6 +123,14 @@ def _arm_pairs(records: list[RunRecord]) -> list[tuple[str, Arm, list[RunRecord]
             base_arm = (arm[0], "", 0.0)
             if arm[2] == 0 or base_arm not in arms:
                 continue
+            for group in (runs, arms[base_arm]):
+                seeds = [r.seed for r in group]
+                if len(set(seeds)) < len(seeds):
+                    twice = sorted({str(r.run_dir) for r in group if seeds.count(r.seed) > 1})
+                    raise ValueError(
+                        f"{task} {arm_label(arm_of(group[0]))}: several runs share a seed "
+                        f"({', '.join(twice)}); pass one run per seed and arm"
+                    )
             base = {r.seed: r for r in arms[base_arm]}
             pairs = [(r, base[r.seed]) for r in sorted(runs, key=lambda r: r.seed) if r.seed in base]
             out.append((task, arm, [r for rs in arms.values() for r in rs], pairs))
@@ -167,11 +174,6 @@ def return_rows(records: list[RunRecord], sam_cost: float | None = None) -> list
     return out
 
 
-# (value_error.csv column, the measure's name): the value error with each episode's bias removed, and
-# |V - V-hat| at each episode's first state
-VALUE_ERRORS = (("centred_mae_states", "value error, bias removed"), ("abs_error", "abs(V - V-hat)"))
-
-
 def value_step(runs: list[RunRecord]) -> int | None:
     """The last evaluation step at which every run has value errors."""
     steps = [{int(v["step"]) for v in r.value_errors} for r in runs]
@@ -179,34 +181,38 @@ def value_step(runs: list[RunRecord]) -> int | None:
     return max(common) if common else None
 
 
-def mechanism(r: RunRecord, at_step: int | None) -> dict[str, float]:
-    """The run's measures of what SAM is claimed to improve, all lower-is-better: the value errors at
-    evaluation step ``at_step`` (mean over its episodes), and from each diagnosis (``flatwm
-    diagnose``: the end's ``diagnostics.json``, a kept checkpoint's ``diagnostics_<step>.json``) per
-    split the consistency loss, lambda_max, R1 at each radius measured and the open-loop latent
-    error at the longest horizon. Unreadable diagnoses are left out (the Hessian section names them)."""
-    out: dict[str, float] = {}
-    for key, name in VALUE_ERRORS:
+def mechanism(r: RunRecord, at_step: int | None) -> dict[str, tuple[float, int | None]]:
+    """The run's measures of what SAM is claimed to improve, all lower-is-better, each with the step
+    it was measured at: the value errors at evaluation step ``at_step`` (mean over its episodes),
+    and from each diagnosis (``flatwm diagnose``: the end's ``diagnostics.json``, a kept
+    checkpoint's ``diagnostics_<step>.json``) per split the consistency loss, lambda_max, R1 at each
+    radius measured and the open-loop latent error at the longest horizon. Unreadable diagnoses are
+    left out (the Hessian section names them)."""
+    out: dict[str, tuple[float, int | None]] = {}
+    for key, name, _ in VALUE_MEASURES:
         errors = [v[key] for v in r.value_errors if int(v["step"]) == at_step and key in v]
         if errors:
-            out[f"{name} @{at_step}"] = float(np.mean(errors))
+            out[f"{name} @{at_step}"] = float(np.mean(errors)), at_step
     for name in [*kept_diagnostics([r]), DIAGNOSTICS]:
         path = r.run_dir / name
         if not path.exists():
             continue
         try:
-            d = parse_file(path, lambda p: json.loads(p.read_text()))
+            d = read_diagnosis(path)
         except RunError:
             continue
-        at = "end" if name == DIAGNOSTICS else name.removeprefix("diagnostics_").removesuffix(".json")
+        at, step = (
+            "end" if name == DIAGNOSTICS else name.removeprefix("diagnostics_").removesuffix(".json"),
+            d.get("step"),
+        )
         for split, m in sorted(d.get("splits", {}).items()):
             for key, quantity in (("loss", "consistency loss"), ("lambda_max", "lambda_max")):
                 if key in m:  # a diagnosis from before a measure was added lacks it
-                    out[f"{split} {quantity} @{at}"] = m[key]
+                    out[f"{split} {quantity} @{at}"] = m[key], step
             for radius, v in sorted(m.get("r1", {}).items(), key=lambda kv: float(kv[0])):
-                out[f"{split} R1 r={radius} @{at}"] = v
+                out[f"{split} R1 r={radius} @{at}"] = v, step
             if latent := m.get("open_loop", {}).get("latent"):
-                out[f"{split} open-loop k={len(latent)} @{at}"] = latent[-1]
+                out[f"{split} open-loop k={len(latent)} @{at}"] = latent[-1], step
     return out
 
 
@@ -220,7 +226,10 @@ def mechanism_rows(records: list[RunRecord]) -> list[dict[str, Any]]:
         measured = [(mechanism(a, at_step), mechanism(b, at_step)) for a, b in pairs]
         names = list(dict.fromkeys(k for ma, mb in measured for k in ma if k in mb))
         for name in names:
-            values = [(ma[name], mb[name]) for ma, mb in measured if name in ma and name in mb]
+            # a pair is measured at one step (an unfinished run's last diagnosis is not compared with an end)
+            values = [
+                (ma[name][0], mb[name][0]) for ma, mb in measured if name in ma and ma[name][1:] == mb.get(name, ())[1:]
+            ]
             row = {"task": task, "arm": arm_label(arm), "rho": arm[2], "measure": name}
             out.append(row | _paired(values, higher_is_better=False))
     return out
@@ -309,8 +318,8 @@ def section(records: list[RunRecord], out: Path | None, paper_gains: list[float]
             "**The mechanism**, lower is the paper's direction for each (H1: the arm's is lower). *value error, bias "
             "removed @N*: the mean over evaluation episodes at step N (the last every run of the task reached) of "
             "mean abs(e - mean e) along the episode, e = V-hat(s_t) - G_t; *abs(V - V-hat) @N*: at each episode's "
-            "first state. From `flatwm diagnose`, per split and diagnosed checkpoint (@5000: the kept "
-            "checkpoint_5000; @end: the last): *consistency loss* the split's whole loss, *lambda_max* its top "
+            "first state. From `flatwm diagnose`, per split and diagnosed checkpoint (@S: the kept "
+            "checkpoint_S; @end: the last, paired only where both runs' diagnoses are at one step): *consistency loss* the split's whole loss, *lambda_max* its top "
             "Hessian eigenvalue, *R1 r=x* its first-order sharpness at radius x (the same radii for every arm), "
             "*open-loop k=K* the latent error K steps ahead (the tables below define each).",
             "",

@@ -43,11 +43,8 @@ def learning_curves(
             if not steps:
                 continue
             values = np.array([[r.evals[s] for s in steps] for r in runs])
-            mean = values.mean(0)
-            band = np.array([sem(values[:, j]) for j in range(len(steps))]) if len(runs) > 1 else np.zeros(len(steps))
             width = 2.0 if every_seed else None
-            ax.plot(steps, mean, color=colour, linewidth=width, label=f"{label(key)} ({len(runs)} seeds)")
-            ax.fill_between(steps, mean - band, mean + band, color=colour, alpha=0.25)
+            _mean_band(ax, steps, values, colour, f"{label(key)} ({len(runs)} seeds)", linewidth=width)
         ax.set_title(task)
         ax.set_xlabel("environment steps")
         ax.set_ylabel("evaluation return")
@@ -56,6 +53,14 @@ def learning_curves(
     files.save_figure(fig, path)
     plt.close(fig)
     return path
+
+
+def _mean_band(ax: Any, steps: list, values: np.ndarray, colour: str, label: str, **line: Any) -> None:
+    """The mean over rows of ``values`` (runs x steps) as a line, ± its SEM as a band (none for one run)."""
+    mean = values.mean(0)
+    band = np.array([sem(values[:, j]) for j in range(len(steps))]) if len(values) > 1 else np.zeros(len(steps))
+    ax.plot(steps, mean, color=colour, label=label, **line)
+    ax.fill_between(steps, mean - band, mean + band, color=colour, alpha=0.25)
 
 
 def _pyplot():  # noqa: ANN202 - matplotlib's module
@@ -121,10 +126,7 @@ def value_error_figure(records: list[RunRecord], path: Path) -> Path:
                 if not steps:
                     continue
                 per_run = np.array([[np.mean([v[key] for v in r.value_errors if v["step"] == s]) for s in steps] for r in runs])  # fmt: skip
-                mean = per_run.mean(0)
-                band = np.array([sem(per_run[:, j]) for j in range(len(steps))]) if len(runs) > 1 else 0 * mean
-                ax.plot(steps, mean, marker=".", color=colour, label=f"{label} ({len(runs)} runs)")
-                ax.fill_between(steps, mean - band, mean + band, color=colour, alpha=0.25)
+                _mean_band(ax, steps, per_run, colour, f"{label} ({len(runs)} runs)", marker=".")
                 ax.set_xlabel("environment steps")
                 ax.set_ylabel(f"value error, {name}")
         (x0, x1), (y0, y1) = scatter.get_xlim(), scatter.get_ylim()

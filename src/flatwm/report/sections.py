@@ -200,6 +200,11 @@ DIAGNOSTICS = "diagnostics.json"
 KEPT = re.compile(r"diagnostics_(\d+)\.json")  # a kept checkpoint's (not, e.g., a study's diagnostics_biased.json)
 
 
+def read_diagnosis(path: Path) -> dict[str, Any]:
+    """A ``flatwm diagnose`` result; raises :class:`RunError` naming the file it cannot read."""
+    return parse_file(path, lambda p: json.loads(p.read_text()))
+
+
 def kept_diagnostics(records: list[RunRecord]) -> list[str]:
     """The names of the diagnoses of kept checkpoints (``diagnostics_<step>.json``) any run has,
     in step order."""
@@ -222,7 +227,7 @@ def hessian_section(
             missing += 1
             continue
         try:
-            d = parse_file(path, lambda p: json.loads(p.read_text()))
+            d = read_diagnosis(path)
         except RunError as err:
             unreadable.append(str(err))
             continue
@@ -462,7 +467,7 @@ VALUE_MEASURES = (
     ("abs_error", "abs(V - V-hat)", "abs(V - V-hat) at each episode's first state"),
     (
         "centred_mae_states",
-        "mean abs(e - mean e) along episodes",
+        "value error, bias removed",
         "mean abs(e - mean e) along each episode, e = V-hat(s_t) - G_t over the starts with a complete return "
         "(the error with the episode's bias removed)",
     ),
