@@ -23,7 +23,7 @@ pytest.importorskip("gymnasium")
 
 from tiny import TINY_SHORT, TINY_TDMPC2, episodes_cut_at, rows, run_config  # noqa: E402
 
-from flatwm import cli  # noqa: E402
+from flatwm import __version__, cli  # noqa: E402
 from flatwm.agents.tdmpc2 import TDMPC2Agent, TDMPC2Config  # noqa: E402
 from flatwm.envs import make  # noqa: E402
 from flatwm.train import checkpoint  # noqa: E402
@@ -136,6 +136,8 @@ def test_smoke_training_writes_every_file(tmp_path: Path, variant: dict, request
     assert saved["sam"]["rho"] == variant["sam.rho"] and saved["sam"]["target"] == variant.get("sam.target", "dynamics")
     meta = json.loads((run_dir / "meta.json").read_text())
     assert meta["device"] == "cpu" and meta["packages"]["torch"] and meta["description"]["parameters"]["total"] > 0
+    # the code that ran is named by flatwm's own version and the revision, not the installed metadata
+    assert "flatwm" not in meta["packages"] and meta["flatwm"] == __version__ and "git_revision" in meta
     state = checkpoint.load(run_dir / checkpoint.CHECKPOINT)
     assert state["loop"]["complete"] and state["loop"]["step"] == cfg["steps"] + 1
 

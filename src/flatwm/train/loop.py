@@ -78,7 +78,9 @@ def seed_steps(cfg: Any, episode_length: int) -> int:
 
 
 def package_versions() -> dict[str, str]:
-    names = ["flatwm", "torch", "numpy", "omegaconf", "dm-control", "mujoco", "gymnasium", "ale-py", "ray"]
+    # not flatwm's own: its installed metadata need not be the code that ran (a worktree on PYTHONPATH);
+    # meta.json's "flatwm" and "git_revision" name that
+    names = ["torch", "numpy", "omegaconf", "dm-control", "mujoco", "gymnasium", "ale-py", "ray"]
     out = {}
     for name in names:
         try:
