@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import re
 import shlex
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -153,3 +154,20 @@ def test_the_online_pilots_table_is_what_its_committed_runs_give() -> None:
     study = RESULTS / "online-cpu"
     out = _output(study / "pilot.py", study / "runs" / "online-cpu", "--random", study / "random-policy.csv")
     assert out == (study / "pilot.md").read_text()
+
+
+def test_the_online_studys_cost_table_sums_the_runs_own_wall_times(tmp_path: Path) -> None:
+    """cost.py on the committed pilot runs (85 and 86 minutes, from pilot.md), and an unfinished run
+    counted apart, not as finished."""
+    pytest.importorskip("torch")
+    study = RESULTS / "online-cpu"
+    out = _output(study / "cost.py", study / "runs" / "online-cpu")
+    assert "| dmc/walker-walk | radius 0 | 1 | 85 min (85-85) | 0.39 s | 104 s | 1.4 |" in out
+    assert "Finished runs: 2, 2.9 core-hours; unfinished: 0" in out
+    shutil.copytree(study / "runs" / "online-cpu", tmp_path / "runs")
+    train = next((tmp_path / "runs").rglob("dmc-walker-walk/*/*/*/train.csv"))
+    rows = train.read_text().splitlines()
+    train.write_text("\n".join(rows[:-4]) + "\n")  # its last four episodes not yet run
+    out = _output(study / "cost.py", tmp_path / "runs")
+    assert "| dmc/walker-walk | radius 0 | 0 | - | - | - | 0.0 |" in out
+    assert "Finished runs: 1, 1.4 core-hours; unfinished: 1, " in out
