@@ -227,9 +227,8 @@ def mechanism_rows(records: list[RunRecord]) -> list[dict[str, Any]]:
         names = list(dict.fromkeys(k for ma, mb in measured for k in ma if k in mb))
         for name in names:
             # a pair is measured at one step (an unfinished run's last diagnosis is not compared with an end)
-            values = [
-                (ma[name][0], mb[name][0]) for ma, mb in measured if name in ma and ma[name][1:] == mb.get(name, ())[1:]
-            ]
+            both = [(ma[name], mb[name]) for ma, mb in measured if name in ma and name in mb]
+            values = [(a, b) for (a, at_a), (b, at_b) in both if at_a == at_b]
             row = {"task": task, "arm": arm_label(arm), "rho": arm[2], "measure": name}
             out.append(row | _paired(values, higher_is_better=False))
     return out
