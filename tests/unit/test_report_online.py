@@ -179,6 +179,16 @@ def test_the_mechanism_is_tested_in_the_papers_direction_in_one_family_and_recom
     (tmp_path / "report.md").write_text(text.replace(cell, cell.replace("| 3 |", "| 2 |"), 1))
     done = subprocess.run(check, capture_output=True, text=True, timeout=120)
     assert done.returncode == 1 and "'common open-loop k=16 @500') seeds: report 2, recomputed 3" in done.stderr
+    # a run diagnosed at another step (say, not yet finished) is not paired at @end; its @500 still is
+    unfinished = next(r for r in records if r.task == "dmc/walker-walk" and r.sam["rho"] == 1e-2 and r.seed == 1)
+    d = json.loads((unfinished.run_dir / "diagnostics.json").read_text())
+    (unfinished.run_dir / "diagnostics.json").write_text(json.dumps(d | {"step": 800}))
+    walker = [r for r in rows(records, 1.25) if r["task"] == "dmc/walker-walk" and r["rho"] == 1e-2]
+    seeds = {r["measure"]: r["seeds"] for r in walker if "measure" in r}
+    assert seeds["common lambda_max @end"] == 2 and seeds["common lambda_max @500"] == 3
+    (tmp_path / "report.md").write_text(section(records, None, [], sam_cost=1.25))
+    done = subprocess.run(check, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and "0 mismatches" in done.stdout, done.stderr
 
 
 def _check(root: Path, cost: float, report: Path) -> subprocess.CompletedProcess[str]:
