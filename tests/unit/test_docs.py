@@ -163,11 +163,12 @@ def test_the_online_studys_cost_table_sums_the_runs_own_wall_times(tmp_path: Pat
     study = RESULTS / "online-cpu"
     out = _output(study / "cost.py", study / "runs" / "online-cpu")
     assert "| dmc/walker-walk | radius 0 | 1 | 85 min (85-85) | 0.39 s | 104 s | 1.4 |" in out
-    assert "Finished runs: 2, 2.9 core-hours; unfinished: 0" in out
+    assert "| dmc/finger-spin | radius 0 | 1 | 125 min (125-125) | 0.55 s | 148 s | 2.1 |" in out
+    assert "Finished runs: 3, 4.9 core-hours; unfinished: 0" in out
     shutil.copytree(study / "runs" / "online-cpu", tmp_path / "runs")
     train = next((tmp_path / "runs").rglob("dmc-walker-walk/*/*/*/train.csv"))
     rows = train.read_text().splitlines()
     train.write_text("\n".join(rows[:-4]) + "\n")  # its last four episodes not yet run
     out = _output(study / "cost.py", tmp_path / "runs")
     assert "| dmc/walker-walk | radius 0 | 0 | - | - | - | 0.0 |" in out
-    assert "Finished runs: 1, 1.4 core-hours; unfinished: 1, " in out
+    assert "Finished runs: 2, 3.5 core-hours; unfinished: 1, " in out
