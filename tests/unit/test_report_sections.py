@@ -191,3 +191,9 @@ def test_report_command_writes_every_section_and_figure(runs: Path, tmp_path: Pa
         assert heading in text, heading
     for figure in ("learning_curves.png", "return_vs_radius.png", "value_error.png"):
         assert (out / figure).stat().st_size > 0 and f"({figure})" in text
+    assert "No evaluation step is shared" not in text
+    # a run that has not evaluated yet leaves its task without a common step: the report says so
+    started = run(runs, "dmc/humanoid-run", 9, 0.0, "dynamics", 1.0)
+    (started / "eval.csv").write_text("step,episode_reward,seed\n")
+    assert main(["report", str(runs), "--out", str(out)]) == 0
+    assert "No evaluation step is shared by every run of dmc/humanoid-run" in (out / "report.md").read_text()

@@ -185,6 +185,13 @@ def cmd_report(args: argparse.Namespace) -> int:
             f" {len(unfinished)} of them have not reached their budget (still running, or stopped): "
             "tables compare at the last step every run of a task reached."
         )
+    tasks = sorted({r.task for r in records})
+    unshared = [t for t in tasks if not set.intersection(*(set(r.evals) for r in records if r.task == t))]
+    if unshared:
+        text += (
+            f" No evaluation step is shared by every run of {', '.join(unshared)} (a run without an evaluation "
+            "yet?), so the tables that compare returns leave it out: pass only the runs to compare."
+        )
     if skipped:
         text += f"\n\n{len(skipped)} run directories could not be read and are left out:\n\n"
         text += "\n".join(f"- {problem}" for problem in skipped)
