@@ -317,6 +317,38 @@ def test_preempted_mid_episode_on_dmc_resumes_to_the_same_result(
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
+def test_preempted_during_an_evaluation_resumes_to_the_same_result(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """SIGTERM while MPPI evaluation episodes run (they can outlast a scheduler's grace): the
+    evaluation is abandoned, the run checkpoints with it still due, and the resumed run evaluates
+    from the same random state, so it ends as the uninterrupted one, logs and weights."""
+    keys = {"sam.rho": 0.0, "eval_freq": DMC_EPISODE}  # planning: evaluation draws MPPI's samples
+    whole = train(config(tmp_path / "whole", **keys))
+    calls = {"n": 0}
+    original = TDMPC2Agent.act
+
+    def signalled(self: TDMPC2Agent, obs: torch.Tensor, t0: bool = False, eval_mode: bool = False) -> torch.Tensor:
+        calls["n"] += eval_mode
+        if eval_mode and calls["n"] == DMC_EPISODE + 30:  # the 30th decision of the evaluation at step 100
+            os.kill(os.getpid(), signal.SIGTERM)
+        return original(self, obs, t0=t0, eval_mode=eval_mode)
+
+    monkeypatch.setattr(TDMPC2Agent, "act", signalled)
+    with pytest.raises(Preempted, match="preempted by SIGTERM at step 100"):
+        train(config(tmp_path / "cut", **keys))
+    monkeypatch.undo()
+    cut = tmp_path / "cut"
+    saved = checkpoint.load(cut / checkpoint.CHECKPOINT)
+    assert saved["loop"]["eval_next"] and not saved["loop"]["mid_episode"]
+    assert [r["step"] for r in rows(cut / "eval.csv")] == ["0"]  # the abandoned evaluation logged nothing
+    train(config(cut, **keys, resume=True))
+    for name in ("eval.csv", "train.csv", "value_error.csv"):
+        assert rows(cut / name) == rows(whole / name), name
+    wa, wb = final_weights(whole), final_weights(cut)
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
 def test_preempted_on_a_gym_task_checkpoints_at_the_episode_end(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, short_run: Path
 ) -> None:

@@ -161,6 +161,36 @@ def test_killed_or_preempted_run_resumes_to_the_same_result(
         train(config(cut, resume=True, **{**settings, "model_lr": 1e-3}))
 
 
+def test_preempted_during_the_last_evaluation_resumes_to_the_same_result(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, sam_off_run: Path
+) -> None:
+    """SIGTERM during the evaluation at the end: abandoned, nothing logged, checkpointed with it still
+    due; the resumed run evaluates from the same random state and ends as the uninterrupted one."""
+    calls = {"n": 0}
+    original = TwisterAgent.act
+
+    def signalled(self: TwisterAgent, obs: torch.Tensor, t0: bool, eval_mode: bool) -> torch.Tensor:
+        calls["n"] += eval_mode
+        if eval_mode and calls["n"] == 30:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return original(self, obs, t0, eval_mode)
+
+    monkeypatch.setattr(TwisterAgent, "act", signalled)
+    with pytest.raises(Preempted):
+        train(config(tmp_path / "cut", **RESUMABLE))
+    monkeypatch.undo()
+    cut = tmp_path / "cut"
+    assert not (cut / "eval.csv").exists() or rows(cut / "eval.csv") == []
+    assert not json.loads((cut / "preempted.json").read_text())["mid_episode"]
+    train(config(cut, resume=True, **RESUMABLE))
+    for name in ("eval.csv", "value_error.csv", "train.csv"):
+        assert rows(cut / name) == rows(sam_off_run / name), name
+    wa = checkpoint.load(sam_off_run / checkpoint.CHECKPOINT)["agent"]
+    wb = checkpoint.load(cut / checkpoint.CHECKPOINT)["agent"]
+    for part in ("model", "actor", "critic", "slow_critic"):
+        assert all(torch.equal(wa[part][k], wb[part][k]) for k in wa[part]), part
+
+
 def test_cli_describes_the_published_agent_and_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     # in this process: `python -m flatwm` itself is run as a subprocess by test_cli_and_example.py
     from flatwm import cli

@@ -204,22 +204,46 @@ def evaluate(
     return summary, values
 
 
-def evaluate_and_log(trainer: Any, bar: Any) -> None:
+class _Interrupted(Exception):
+    """A preemption signal arrived during an evaluation."""
+
+
+def evaluate_and_log(trainer: Any, bar: Any, requested: Callable[[], str | None] = lambda: None) -> str | None:
     """Evaluate a training loop's agent (``Trainer`` or ``StreamTrainer``) now (``final_eval_episodes``
     episodes at the last step where set, else ``eval_episodes``), log the summary to
-    ``eval.csv`` and each episode's values to ``value_error.csv``, and write the video if asked."""
+    ``eval.csv`` and each episode's values to ``value_error.csv``, and write the video if asked.
+
+    ``requested()`` (a preemption guard's signal name, or None) is asked after each decision: an
+    evaluation of MPPI episodes can outlast a scheduler's grace by minutes. Where it names a signal,
+    the evaluation is abandoned, nothing is logged, the random streams it drew from (global, the
+    loop's, the environment's) are put back as they were before it, and the name is returned: the
+    caller checkpoints with the evaluation still due, and the resumed run makes it as an
+    uninterrupted run would."""
     cfg, step = trainer.cfg, trainer.state.step
     episodes = cfg.final_eval_episodes if cfg.final_eval_episodes and step >= cfg.steps else cfg.eval_episodes
     video = trainer.run_dir / "videos" / f"step_{step}.mp4" if cfg.save_video else None
     from tqdm import tqdm
 
+    before = global_rng_state(), trainer.rng.bit_generator.state, trainer.env.rng_state()
+
+    def tick(ev: Any) -> None:
+        ev.update(1)
+        if requested():
+            raise _Interrupted
+
     # planning makes evaluation the slowest part of a short run: it gets a bar (decisions) of its own
     total = episodes * trainer.env.max_episode_steps
     started = time.perf_counter()
-    with tqdm(total=total, desc="evaluating", unit="act", disable=bar.disable, leave=False, dynamic_ncols=True) as ev:
-        summary, values = evaluate(
-            trainer.agent, trainer.env, episodes, trainer.agent.discount, video, tick=lambda: ev.update(1)
-        )
+    try:
+        with tqdm(total=total, desc="evaluating", unit="act", disable=bar.disable, leave=False, dynamic_ncols=True) as ev:  # fmt: skip
+            summary, values = evaluate(
+                trainer.agent, trainer.env, episodes, trainer.agent.discount, video, tick=lambda: tick(ev)
+            )
+    except _Interrupted:
+        set_global_rng_state(before[0])
+        trainer.rng.bit_generator.state = before[1]
+        trainer.env.set_rng_state(before[2])
+        return requested()
     summary["eval_seconds"] = time.perf_counter() - started  # elapsed_time includes it: what training cost is the rest
     bar.unpause()  # the step bar's rate and ETA leave the evaluation's time out
     trainer.logger.log("eval", {**trainer._common(), **summary, "seed": cfg.seed})
@@ -228,6 +252,7 @@ def evaluate_and_log(trainer: Any, bar: Any) -> None:
     bar.write(
         f"eval  step {step:>8d}  return {summary['episode_reward']:9.2f}  |V - V-hat| {summary['value_abs_error']:8.2f}"
     )
+    return None
 
 
 def open_logger(cfg: Any, run_dir: Path) -> RunLogger:
@@ -500,7 +525,8 @@ class Trainer:
                     s.eval_next = True
                 if done:
                     if s.eval_next:
-                        evaluate_and_log(self, bar)
+                        if stopped := evaluate_and_log(self, bar, lambda: guard.requested):
+                            self._preempt(stopped, mid_episode=False)  # eval_next kept: the resumed run evaluates
                         s.eval_next = False
                     if s.step > 0:
                         if s.last_info.get("terminated", 0.0) and not self.agent.episodic:

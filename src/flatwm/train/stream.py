@@ -123,7 +123,8 @@ class StreamTrainer:
                 keep_due_checkpoints(self, saved=periodic)
                 if s.done:
                     if s.eval_next or s.step >= cfg.steps:
-                        evaluate_and_log(self, bar)
+                        if stopped := evaluate_and_log(self, bar, lambda: guard.requested):
+                            stop_preempted(self, stopped, mid_episode=False)  # the resumed run evaluates
                         s.eval_next = False
                     if s.episode_length > 0:
                         self.logger.log(
