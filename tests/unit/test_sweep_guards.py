@@ -1,10 +1,12 @@
-"""What a sweep must not do: start a locked run, delete a file it cannot read, write outside --out."""
+"""What a sweep must not do: start a locked run, delete a file it cannot read, clear a run kept without
+its checkpoint, write outside --out."""
 
 from __future__ import annotations
 
 import fcntl
 import json
 import os
+import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -16,6 +18,7 @@ from flatwm.config import ConfigError
 from flatwm.experiments import expand, load_spec
 from flatwm.experiments.local import examine, run_local, summary
 from flatwm.train.lock import LOCK, run_lock_held
+from flatwm.train.run import plan_start
 
 SPEC = {
     "name": "guards",
@@ -131,3 +134,50 @@ def test_a_dry_run_refuses_unknown_suites_and_tasks_naming_the_valid_ones(
     assert main(["sweep", str(spec), "--dry-run", "--out", str(tmp_path / "out")]) == 2
     assert "unknown suite 'dcm'" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+ONLINE_CPU = Path(__file__).resolve().parents[2] / "docs" / "results" / "online-cpu"
+
+
+def test_a_committed_online_study_is_skipped_not_cleared_and_trained_again(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """The online-cpu study's committed runs (CSV and JSON, no checkpoint) placed where its spec puts
+    them: the sweep skips the complete ones, and keeps, unstarted, one whose checkpoint is gone
+    mid-run; before, both counted as new, and starting them cleared their logs."""
+    runs = {r.run_dir.name: r for r in expand(load_spec(ONLINE_CPU / "spec.yaml"), tmp_path)}
+    committed = sorted((ONLINE_CPU / "runs" / "online-cpu").glob("dmc-*-run/*/*/seed1-*"))
+    committed += sorted((ONLINE_CPU / "runs" / "online-cpu").glob("dmc-walker-walk/*/*/seed1-*"))
+    assert len(committed) == 2
+    for source in committed:
+        shutil.copytree(source, runs[source.name].run_dir)
+    done = [runs[s.name] for s in committed]
+
+    def kept() -> list[dict[str, tuple[int, bytes]]]:  # the runs' files (the sweep writes its status.json beside them)
+        return [snapshot(r.run_dir) for r in done]
+
+    assert [examine(r.run_dir)[0] for r in done] == ["complete", "complete"]
+    before = kept()
+    outcomes = run_local(done, workers=1, threads_per_run=1)
+    assert [o.status for o in outcomes] == ["skipped", "skipped"]
+    assert kept() == before  # not a byte touched
+    assert main(["sweep", str(ONLINE_CPU / "spec.yaml"), "--dry-run", "--out", str(tmp_path)]) == 0
+    listed = capsys.readouterr().out
+    assert all(f"{r.id}  complete" in listed for r in done) and listed.count(" new ") == 28
+
+    # the same run cut to step 5,000 (past its checkpoints, every 1,000 steps), its checkpoint gone
+    cut = done[0].run_dir / "train.csv"
+    lines = cut.read_text().splitlines(keepends=True)
+    cut.write_text("".join(line for line in lines if not line[0].isdigit() or int(line.split(",")[0]) <= 5000))
+    state, why = examine(done[0].run_dir)
+    assert state == "kept" and "reaches step 5000 of 10000" in why and "no checkpoint" in why
+    before = kept()
+    (outcome,) = run_local([done[0]], workers=1, threads_per_run=1)
+    assert outcome.status == "attention" and "move it away" in outcome.error
+    assert kept() == before
+    for resume in (True, False):  # flatwm train on it refuses too, before touching anything
+        cfg = done[0].config()
+        cfg.resume = resume
+        with pytest.raises(FileExistsError, match="no checkpoint to resume from"):
+            plan_start(cfg, done[0].run_dir)
+    assert kept() == before

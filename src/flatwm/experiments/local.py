@@ -28,7 +28,6 @@ import signal
 import threading
 import time
 import traceback
-import warnings
 from collections import Counter, deque
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager, suppress
@@ -42,7 +41,7 @@ from flatwm.experiments.spec import Run, continued_run
 from flatwm.train import checkpoint
 from flatwm.train.checkpoint import UNREADABLE, unreadable
 from flatwm.train.lock import LOCK, run_lock_held
-from flatwm.train.logging import read_rows
+from flatwm.train.logging import kept_logs, last_logged
 from flatwm.train.loop import read_meta, write_meta
 from flatwm.train.offline import FINAL
 from flatwm.train.offline import LOG as OFFLINE_LOG
@@ -54,7 +53,7 @@ STATUS_FILE = "status.json"
 # SLURM's default KillWait (30 s), which is what a scheduler's SIGTERM leaves the sweep
 STOP_GRACE = 25.0
 # a run in one of these states is not started: its outcome says why
-BLOCKED = {"locked": "locked", "unreadable": "attention"}
+BLOCKED = {"locked": "locked", "unreadable": "attention", "kept": "attention"}
 
 
 @dataclass
@@ -69,13 +68,19 @@ class Outcome:
 def examine(run_dir: Path, updates: int | None = None) -> tuple[str, str]:
     """The run's state and, for a run that must not be started, why: ``complete``,
     ``resumable`` (a checkpoint to continue from), ``failed``, ``new``, ``locked`` (another
-    process holds its lock) or ``unreadable`` (a checkpoint that cannot be loaded; kept).
+    process holds its lock), ``unreadable`` (a checkpoint that cannot be loaded; kept) or ``kept``
+    (logs past a checkpoint that is gone; kept). A complete run kept without its checkpoint (a
+    committed study) is ``complete``: it is skipped, never cleared and trained again.
     ``updates``: an offline run's budget, which a finished checkpoint with fewer has not met."""
     if run_lock_held(run_dir):
         return "locked", f"another process holds {run_dir / LOCK}"
     path = run_dir / checkpoint.CHECKPOINT
-    if not path.exists() and (run_dir / FINAL).exists():
-        return "complete", ""  # an offline run kept without its checkpoint (a committed study)
+    if not path.exists():
+        if (run_dir / FINAL).exists():
+            return "complete", ""  # an offline run kept without its checkpoint (a committed study)
+        kept, why = kept_logs(run_dir)  # an online one: its logs say whether it finished
+        if kept:
+            return kept, why
     if path.exists():
         try:
             loop = checkpoint.load(path, mmap=True)["loop"]
@@ -148,16 +153,9 @@ def execute(run: Run, retries: int) -> Outcome:
 
 def last_step(run_dir: Path) -> int:
     """The step of the run's last logged episode, or an offline run's last measured update (0 before)."""
-    path, key = run_dir / "train.csv", "step"
-    if not path.exists():
-        path, key = run_dir / OFFLINE_LOG, "update"
-    with warnings.catch_warnings():  # a torn last row (a run killed mid-write) is the sweep's normal case here
-        warnings.simplefilter("ignore", UserWarning)
-        rows = read_rows(path)
-    try:
-        return int(float(rows[-1][key])) if rows else 0
-    except (KeyError, TypeError, ValueError):
-        return 0
+    if (run_dir / "train.csv").exists():
+        return last_logged(run_dir / "train.csv", "step")
+    return last_logged(run_dir / OFFLINE_LOG, "update")
 
 
 def progress_table(runs: list[Run], finished: set[str], steps: dict[str, int]) -> str:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import math
 import os
 import warnings
@@ -28,6 +29,41 @@ def read_rows(path: Path) -> list[dict[str, str]]:
         )
         text = text[:cut]
     return list(csv.DictReader(io.StringIO(text, newline="")))
+
+
+def last_logged(path: Path, key: str) -> int:
+    """``key`` of the last whole row of a run's CSV log, as an int (0 when there is none or it is not a
+    number). No warning for a torn last row: a run being written, or killed, is this reader's normal case."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        rows = read_rows(path)
+    try:
+        return int(float(rows[-1][key])) if rows else 0
+    except (KeyError, TypeError, ValueError):
+        return 0
+
+
+def kept_logs(run_dir: Path) -> tuple[str, str]:
+    """What an online run's directory holds when its checkpoint is gone (a committed study keeps only
+    its CSV and JSON files; a user may delete checkpoints for space), from ``train.csv`` and
+    ``config.json``: ``("complete", why)`` where train.csv reached the budget (the loops log the last
+    episode after the final evaluation), ``("kept", why)`` where it logged past the first periodic
+    checkpoint (so the run had one, since deleted: it can neither resume nor start again without
+    clearing its logs), else ``("", "")``: a run that died before its first checkpoint, or none."""
+    try:
+        cfg = json.loads((run_dir / "config.json").read_text())
+        steps, every = int(cfg["steps"]), int(cfg.get("checkpoint_freq", 0))
+    except (OSError, ValueError, KeyError, TypeError):
+        return "", ""
+    step = last_logged(run_dir / "train.csv", "step")
+    if steps > 0 and step >= steps:
+        return "complete", f"{run_dir} holds a complete run kept without its checkpoint (train.csv reaches step {steps})"
+    if every > 0 and step >= every:
+        return "kept", (
+            f"{run_dir}: its train.csv reaches step {step} of {steps} but it holds no checkpoint to resume from "
+            "(deleted?); kept as it is: move it away to train it again"
+        )
+    return "", ""
 
 
 def _text(path: Path) -> str:

@@ -17,6 +17,7 @@ from flatwm.nn import cpu_kernels
 from flatwm.train import checkpoint
 from flatwm.train.allocator import keep_freed_memory
 from flatwm.train.lock import hold_run_lock
+from flatwm.train.logging import kept_logs
 from flatwm.train.loop import Trainer, write_run_files
 from flatwm.train.seeding import set_seed
 from flatwm.train.stream import StreamTrainer
@@ -111,6 +112,9 @@ def plan_start(cfg: Any, run_dir: Path) -> str:
             )
         return "resume"
     saved = run_dir / "config.json"
+    kept, why = kept_logs(run_dir)
+    if kept:  # logs that no checkpoint backs: a start would clear them, a resume has nothing to load
+        raise FileExistsError(f"{why}; choose another run_dir or exp_name")
     if not saved.exists():
         if cfg.resume:
             raise FileNotFoundError(
