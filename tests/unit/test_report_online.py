@@ -197,7 +197,7 @@ def _check(root: Path, cost: float, report: Path) -> subprocess.CompletedProcess
     return subprocess.run(command, capture_output=True, text=True, timeout=120)
 
 
-@pytest.mark.parametrize("cost", [2.0, 0.8])
+@pytest.mark.parametrize("cost", [2.0, 0.8, 1.09, 1.08])
 def test_equal_compute_windows_nan_and_missing_measures_agree_with_the_recomputation(
     tmp_path: Path, cost: float
 ) -> None:

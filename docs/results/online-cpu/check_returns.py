@@ -174,7 +174,13 @@ def tests(root: Path, cost: float, seeds: set[int] | None = None) -> list[dict]:
                 continue
             first, last = steps[0], steps[-1]
             pairs = [(by_seed[s], curves[base][s]) for s in sorted(by_seed) if s in curves[base]]
-            lo, hi = first * max(1.0, cost), last * min(1.0, cost)
+            # the compute both spent, [first, last] x cost, on each one's own step axis; written out, not
+            # as (first * cost) / cost, which rounds below ``first`` and leaves the window (cost 1.09)
+            arm_window, base_window = (
+                ((first, last / cost), (first * cost, last))
+                if cost >= 1
+                else ((first / cost, last), (first, last * cost))
+            )
             for metric in METRICS:
                 if metric == "final":
                     values = [(a[last], b[last]) for a, b in pairs]
@@ -183,9 +189,7 @@ def tests(root: Path, cost: float, seeds: set[int] | None = None) -> list[dict]:
                 elif metric == "final_equal_compute":
                     values = [(read_at(a, last / cost), b[last]) for a, b in pairs]
                 else:
-                    values = [
-                        (mean_over(a, steps, lo / cost, hi / cost), mean_over(b, steps, lo, hi)) for a, b in pairs
-                    ]
+                    values = [(mean_over(a, steps, *arm_window), mean_over(b, steps, *base_window)) for a, b in pairs]
                 if test := paired(values, higher=True):
                     rows.append({"task": task, "label": label(arm), "name": metric, "metric": True} | test)
             both = [s for s in sorted(by_seed) if s in arms[base]]
