@@ -110,7 +110,7 @@ def test_the_online_reports_paired_tests_are_what_an_independent_recomputation_g
     assert main(["report", str(runs), "--out", str(tmp_path), "--sam-cost", "1.3"]) == 0
     check = (RESULTS / "online-cpu" / "check_returns.py", runs, "--sam-cost", "1.3")
     out = _output(*check, "--report", tmp_path / "report.md")
-    assert "\n18 tests checked" in out and "0 mismatches" in out
+    assert "\n16 tests and 4 Fisher combinations checked" in out and "0 mismatches" in out
     report = tmp_path / "report.md"
     text = report.read_text()
     report.write_text(
@@ -128,7 +128,7 @@ def test_the_online_reports_paired_tests_are_what_an_independent_recomputation_g
         == 0
     )
     out = _output(*check, "--seeds", "2,3", "--report", without / "report.md")
-    assert "\n18 tests checked" in out and "0 mismatches" in out
+    assert "\n16 tests and 4 Fisher combinations checked" in out and "0 mismatches" in out
 
 
 def test_the_walker_run_re_measurement_tables_are_what_the_committed_runs_give() -> None:

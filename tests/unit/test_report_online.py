@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -88,7 +89,8 @@ def test_each_arm_is_paired_with_radius_0_on_final_auc_and_equal_compute(records
     tied = next(r for r in table if r["rho"] == 2.5e-5 and r["metric"] == "final")
     assert math.isnan(tied["t"]) and tied["p_two"] == 1.0
     for r in table:
-        assert r["p_two_holm"] >= r["p_two_bh"] >= r["p_two"] - 1e-12 or r["p_two_holm"] == 1.0
+        if "p_family" in r:
+            assert r["p_family_holm"] >= r["p_family_bh"] >= r["p_family"] - 1e-12 or r["p_family_holm"] == 1.0
 
 
 def test_the_section_states_its_definitions_counts_fisher_and_power_and_the_returns_table_splits_radii(
@@ -142,12 +144,15 @@ def test_the_mechanism_is_tested_in_the_papers_direction_in_one_family_and_recom
         )
     records = load_runs([tmp_path])
     table = rows(records, sam_cost=1.25)
-    names = {r["measure"] for r in table if r["task"] == "dmc/walker-walk" and r["rho"] == 1e-2 and "measure" in r}
+    names = {r["measure"] for r in table if r.get("task") == "dmc/walker-walk" and r["rho"] == 1e-2 and "measure" in r}
     for at in ("500", "end"):
-        for split in ("train", "common"):
-            for q in ("consistency loss", "lambda_max", "R1 r=0", "R1 r=0.01", "open-loop k=16"):
+        for split in ("train", "common"):  # flatness on both splits
+            for q in ("lambda_max", "R1 r=0.01"):
                 assert f"{split} {q} @{at}" in names
-    assert {"value error, bias removed @1000", "abs(V - V-hat) @1000"} <= names and len(names) == 22
+        for q in ("consistency loss", "open-loop k=16"):  # generalisation, on the held-out split only
+            assert f"common {q} @{at}" in names and f"train {q} @{at}" not in names
+        assert not {f"{split} R1 r=0 @{at}" for split in ("train", "common")} & names  # the squared gradient norm
+    assert {"value error, bias removed @1000", "abs(V - V-hat) @1000"} <= names and len(names) == 14
     row = next(
         r
         for r in table
@@ -160,20 +165,35 @@ def test_the_mechanism_is_tested_in_the_papers_direction_in_one_family_and_recom
     assert row["p_two"] == pytest.approx(scipy_stats.ttest_rel(arm, base).pvalue, rel=1e-6)
     ve = next(r for r in table if r.get("measure") == "value error, bias removed @1000" and r["rho"] == 1e-2)
     assert ve["control"] == pytest.approx(np.mean([0.75 * lams[(ve["task"], 0.0, s)] for s in (1, 2, 3)]))
-    # one family: Holm multiplies the smallest p by the number of tests, returns and mechanism together
+    # one family: Holm multiplies the smallest p by the number of tests, returns, mechanism and
+    # Fisher's combinations (per arm and return metric, over the two tasks) together
     tested = [r for r in table if "p_two" in r]
-    assert len(tested) == 2 * 2 * (4 + 22)
-    smallest = min(tested, key=lambda r: r["p_two"])
-    assert smallest["p_two_holm"] == pytest.approx(min(1.0, len(tested) * smallest["p_two"]))
+    fisher = [r for r in table if "chi2" in r]
+    assert len(tested) == 2 * 2 * (4 + 14) and len(fisher) == 2 * 4 - 2  # 2.5e-5 ties final and auc: no t, no Fisher
+    family = tested + fisher
+    smallest = min(family, key=lambda r: r["p_family"])
+    assert smallest["p_family_holm"] == pytest.approx(min(1.0, len(family) * smallest["p_family"]))
+    f = next(r for r in fisher if r["arm"] == "tdmpc2_sam[dynamics] rho=0.01" and r["fisher"] == "auc")
+    ps = [r["p_one"] for r in tested if r.get("metric") == "auc" and r["rho"] == 1e-2]
+    assert f["p"] == pytest.approx(scipy_stats.combine_pvalues(ps, method="fisher").pvalue, rel=1e-9)
+    # the MDE at Holm's first step: a two-tailed test at 0.05 / m
+    final = next(r for r in tested if r.get("metric") == "final" and r["rho"] == 1e-2)
+    n, sd = len(final["differences"]), np.std(final["differences"], ddof=1)
+    tails = scipy_stats.t.ppf(1 - 0.025 / len(family), n - 1) + scipy_stats.t.ppf(0.8, n - 1)
+    assert final["mde_family"] == pytest.approx(tails * sd / math.sqrt(n), rel=1e-6)
     text = section(records, None, paper_dmc_gains(), sam_cost=1.25)
-    assert f"{len(tested)} tests (16 of returns, 88 of the mechanism)" in text
+    assert f"{len(family)} tests (16 of returns, 56 of the mechanism, 6 Fisher combinations)" in text
+    assert f"under Holm over the {len(family)} tests (its first step: p < 0.05 / {len(family)})" in text
     assert "| task | arm | measure | seeds |" in text
     # the independent recomputation agrees with the report's tables, and catches a changed cell
     (tmp_path / "report.md").write_text(text)
     script = Path(__file__).parents[2] / "docs" / "results" / "online-cpu" / "check_returns.py"
     check = [sys.executable, str(script), str(tmp_path), "--sam-cost", "1.25", "--report", str(tmp_path / "report.md")]
     done = subprocess.run(check, capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0 and f"\n{len(tested)} tests checked" in done.stdout and "0 mismatches" in done.stdout
+    assert (
+        done.returncode == 0 and f"\n{len(tested)} tests and {len(fisher)} Fisher combinations checked" in done.stdout
+    )
+    assert "0 mismatches" in done.stdout
     cell = f"| common open-loop k=16 @500 | 3 | {2 * 1.5 * 16 / 50 * np.mean(arm) / 1.5:.4g} |"
     assert cell in text
     (tmp_path / "report.md").write_text(text.replace(cell, cell.replace("| 3 |", "| 2 |"), 1))
@@ -183,12 +203,19 @@ def test_the_mechanism_is_tested_in_the_papers_direction_in_one_family_and_recom
     unfinished = next(r for r in records if r.task == "dmc/walker-walk" and r.sam["rho"] == 1e-2 and r.seed == 1)
     d = json.loads((unfinished.run_dir / "diagnostics.json").read_text())
     (unfinished.run_dir / "diagnostics.json").write_text(json.dumps(d | {"step": 800}))
-    walker = [r for r in rows(records, 1.25) if r["task"] == "dmc/walker-walk" and r["rho"] == 1e-2]
+    walker = [r for r in rows(records, 1.25) if r.get("task") == "dmc/walker-walk" and r["rho"] == 1e-2]
     seeds = {r["measure"]: r["seeds"] for r in walker if "measure" in r}
     assert seeds["common lambda_max @end"] == 2 and seeds["common lambda_max @500"] == 3
     (tmp_path / "report.md").write_text(section(records, None, [], sam_cost=1.25))
     done = subprocess.run(check, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and "0 mismatches" in done.stdout, done.stderr
+    # a changed Fisher p and a changed power figure are caught too
+    text = (tmp_path / "report.md").read_text()
+    cut = re.search(r"under Holm over the \d+ tests \(its first step: p < 0.05 / \d+\) one of (\d+)%", text)
+    assert cut is not None
+    (tmp_path / "report.md").write_text(text[: cut.start(1)] + str(int(cut.group(1)) + 3) + text[cut.end(1) :])
+    done = subprocess.run(check, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 1 and "power under Holm: report" in done.stderr
 
 
 def _check(root: Path, cost: float, report: Path) -> subprocess.CompletedProcess[str]:

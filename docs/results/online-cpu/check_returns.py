@@ -10,15 +10,19 @@ is the return at the last of them, *auc* the trapezoidal area over them divided 
 min(1, cost)] plain steps (computed here by the change of variables c = step x cost: the arm's
 mean over steps [lo / cost, hi / cost], radius 0's over [lo, hi]). The mechanism: the value errors'
 mean over the episodes of the last evaluation step every run of the task has them at, and per
-diagnosis (@end: ``diagnostics.json``; @K: ``diagnostics_K.json``) and split its consistency loss,
-lambda_max, R1 at each radius and the open-loop latent error at the longest horizon. Pairs by
-seed; rel is the mean paired difference over radius 0's mean; p one-tailed in the paper's direction
-(returns: the arm higher; the mechanism: the arm lower), two-tailed beside it, Holm and
-Benjamini-Hochberg over every test, returns and mechanism together (the report's family).
+diagnosis (@end: ``diagnostics.json``; @K: ``diagnostics_K.json``) and split lambda_max and R1 at
+each radius > 0, and on the common split the consistency loss and the open-loop latent error at
+the longest horizon. Pairs by seed; rel is the mean paired difference over radius 0's mean; p
+one-tailed in the paper's direction (returns: the arm higher; the mechanism: the arm lower),
+two-tailed beside it; Fisher's combination of the returns' one-tailed p over tasks per arm and
+metric; Holm and Benjamini-Hochberg over every test, returns, mechanism and Fisher's together (the
+report's family: a paired test by its two-tailed p, a combination by its own).
 
-    python docs/results/online-cpu/check_returns.py RUNS --sam-cost C                  # the tables
-    python docs/results/online-cpu/check_returns.py RUNS --sam-cost C --report REPORT.md   # and check them
-    python docs/results/online-cpu/check_returns.py RUNS --sam-cost C --seeds 2,3,4,5      # seed 1 left out
+    python docs/results/online-cpu/check_returns.py RUNS... --sam-cost C                  # the tables
+    python docs/results/online-cpu/check_returns.py RUNS... --sam-cost C --report REPORT.md   # and check them
+    python docs/results/online-cpu/check_returns.py RUNS... --sam-cost C --seeds 2,3,4,5      # seed 1 left out
+
+RUNS...: the folders (or run directories) the report was given.
 
 ``--seeds`` keeps only those seeds (the study's tests without seed 1, whose baseline runs chose the
 tasks; check them against ``flatwm report`` given only those seeds' run directories).
@@ -48,10 +52,10 @@ METRICS = ("final", "auc", "final_equal_compute", "auc_equal_compute")
 Arm = tuple[str, str, float]
 
 
-def load(root: Path, seeds: set[int] | None = None) -> dict[str, dict[Arm, dict[int, Path]]]:
+def load(roots: list[Path], seeds: set[int] | None = None) -> dict[str, dict[Arm, dict[int, Path]]]:
     """task -> arm -> seed -> run directory, of ``seeds`` (all where None)."""
     runs: dict[str, dict[Arm, dict[int, Path]]] = defaultdict(lambda: defaultdict(dict))
-    for path in sorted(root.rglob("eval.csv")):
+    for path in sorted({p for root in roots for p in root.rglob("eval.csv")}):
         config = json.loads((path.parent / "config.json").read_text())
         sam = config.get("sam") or {}
         rho = float(sam.get("rho") or 0.0)
@@ -96,10 +100,15 @@ def measures(run: Path, at_step: int | None) -> dict[str, tuple[float, object]]:
             continue
         step = diagnosis.get("step")
         for split, m in diagnosis.get("splits", {}).items():
-            for key, quantity in (("loss", "consistency loss"), ("lambda_max", "lambda_max")):
-                if key in m:
-                    out[f"{split} {quantity} @{at}"] = m[key], step
-            out |= {f"{split} R1 r={radius} @{at}": (v, step) for radius, v in m.get("r1", {}).items()}
+            if "lambda_max" in m:
+                out[f"{split} lambda_max @{at}"] = m["lambda_max"], step
+            out |= {
+                f"{split} R1 r={radius} @{at}": (v, step) for radius, v in m.get("r1", {}).items() if float(radius) > 0
+            }
+            if split == "train":  # fit, not generalisation: no claim says SAM lowers it
+                continue
+            if "loss" in m:
+                out[f"{split} consistency loss @{at}"] = m["loss"], step
             latent = m.get("open_loop", {}).get("latent") or []
             if latent:
                 out[f"{split} open-loop k={len(latent)} @{at}"] = latent[-1], step
@@ -146,14 +155,17 @@ def paired(values: list[tuple[float, float]], higher: bool) -> dict | None:
         return None
     x, x0 = np.array(values).T
     d = x - x0
+    one = stats.ttest_rel(x, x0, alternative="greater" if higher else "less")
     return {
+        "t": one.statistic,
         "seeds": len(values), "arm": x.mean(), "r0": x0.mean(), "difference": d.mean(),
         "rel": d.mean() / abs(x0.mean()) if x0.mean() else math.nan,
         # every pair tied: scipy's p is NaN, the report's 1 (no evidence either way)
-        "p_one": np.nan_to_num(stats.ttest_rel(x, x0, alternative="greater" if higher else "less").pvalue, nan=1.0),
+        "p_one": np.nan_to_num(one.pvalue, nan=1.0),
         "p_two": np.nan_to_num(stats.ttest_rel(x, x0).pvalue, nan=1.0),
         # the smallest true difference a one-tailed 5% test detects with 80% power at this spread
         "mde": (stats.t.ppf(0.95, len(d) - 1) + stats.t.ppf(0.8, len(d) - 1)) * d.std(ddof=1) / math.sqrt(len(d)),
+        "d": d,
     }  # fmt: skip
 
 
@@ -161,9 +173,10 @@ def label(arm: Arm) -> str:
     return f"{arm[0]}_sam[{arm[1]}] rho={arm[2]:g}"
 
 
-def tests(root: Path, cost: float, seeds: set[int] | None = None) -> list[dict]:
+def tests(roots: list[Path], cost: float, seeds: set[int] | None = None) -> tuple[list[dict], list[dict]]:
+    """The paired tests and Fisher's combinations, each with its Holm and BH p over all of them."""
     rows = []
-    for task, arms in sorted(load(root, seeds).items()):
+    for task, arms in sorted(load(roots, seeds).items()):
         curves = {arm: {seed: returns(run) for seed, run in by_seed.items()} for arm, by_seed in arms.items()}
         steps = sorted(set.intersection(*(set(e) for seeds in curves.values() for e in seeds.values())))
         valued = [{int(r["step"]) for r in value_errors(run)} for by_seed in arms.values() for run in by_seed.values()]
@@ -200,10 +213,33 @@ def tests(root: Path, cost: float, seeds: set[int] | None = None) -> list[dict]:
                 ]
                 if test := paired(values, higher=False):
                     rows.append({"task": task, "label": label(arm), "name": name, "metric": False} | test)
+    combined = defaultdict(list)
+    for r in rows:
+        if r["metric"] and not math.isnan(r["t"]):  # every pair tied: no t, left out as the report does
+            combined[(r["label"], r["name"])].append(r["p_one"])
+    fisher = []
+    for (lab, metric), ps in sorted(combined.items()):
+        x2 = -2 * sum(math.log(p) if p > 0 else -math.inf for p in ps)
+        fisher.append({"label": lab, "name": metric, "tasks": len(ps), "chi2": x2, "p": stats.chi2.sf(x2, 2 * len(ps))})
+    family = [r["p_two"] for r in rows] + [f["p"] for f in fisher]
     for key, adjust in (("holm", holm), ("bh", bh)):
-        for r, q in zip(rows, adjust([r["p_two"] for r in rows])):
+        for r, q in zip(rows + fisher, adjust(family)):
             r[key] = q
-    return rows
+    for r in rows:  # at Holm's first step: two-tailed 0.05 / m, one tail 0.025 / m
+        n = len(r["d"])
+        r["mde_holm"] = (
+            (stats.t.ppf(1 - 0.025 / len(family), n - 1) + stats.t.ppf(0.8, n - 1)) * r["d"].std(ddof=1) / math.sqrt(n)
+        )
+    return rows, fisher
+
+
+def fisher_table(fisher: list[dict]) -> str:
+    lines = ["| arm | metric | tasks | X² | p | Holm | BH |", "|---|---|---|---|---|---|---|"]
+    for f in fisher:
+        lines.append(
+            f"| {f['label']} | {f['name']} | {f['tasks']} | {f['chi2']:.2f} | {f['p']:.2g} | {f['holm']:.2g} | {f['bh']:.2g} |"
+        )
+    return "\n".join(lines) + "\n"
 
 
 def table(rows: list[dict]) -> str:
@@ -245,10 +281,76 @@ def report_rows(text: str) -> dict[tuple[str, str, str], list[str]]:
     return found
 
 
-def check(rows: list[dict], report: Path) -> list[str]:
+def report_fisher(text: str) -> dict[tuple[str, str], list[str]]:
+    """The report's Fisher table as (arm label, metric) -> [tasks, X², p, Holm, BH]."""
+    found, inside = {}, False
+    for line in text.splitlines():
+        if line.startswith("| arm | metric | tasks | X² |"):
+            inside = True
+            continue
+        if not inside or line.startswith("|---"):
+            continue
+        if not line.startswith("| "):
+            inside = False
+            continue
+        arm, metric, tasks, x2, p = (c.strip() for c in line.strip().strip("|").split(" | "))
+        two, holm_, bh_ = re.fullmatch(r"(\S+) \[(\S+); (\S+)\]", p).groups()
+        found[(arm, metric)] = [tasks, x2, two, holm_, bh_]
+    return found
+
+
+def power_ranges(text: str) -> tuple[list[float], int, list[float]] | None:
+    """The power paragraph's final-return MDE ranges (%, unadjusted and under Holm) and family size."""
+    m = re.search(
+        r"difference of (\d+)% to (\d+)% of radius 0's mean \(80% power, one-tailed 5%\), and under Holm over "
+        r"the (\d+) tests \(its first step: p < 0.05 / \d+\) one of (\d+)% to (\d+)%",
+        text,
+    )
+    if m is None:
+        return None
+    a, b, n, c, d = (int(g) for g in m.groups())
+    return [a, b], n, [c, d]
+
+
+def close(a: float, b: float, rel: float) -> bool:
+    return math.isclose(a, b, rel_tol=rel)
+
+
+def check(rows: list[dict], fisher: list[dict], report: Path) -> list[str]:
     """Each report row against the recomputation, to the report's printed digits."""
-    found = report_rows(report.read_text())
+    text = report.read_text()
+    found = report_rows(text)
     problems = []
+    theirs_fisher = report_fisher(text)
+    for f in fisher:
+        key = (f["label"], f["name"])
+        if key not in theirs_fisher:
+            problems.append(f"Fisher {key}: not in {report}")
+            continue
+        tasks, x2, *ps = theirs_fisher.pop(key)
+        if int(tasks) != f["tasks"] or not (
+            math.isclose(float(x2), f["chi2"], abs_tol=0.006) or x2 == f"{f['chi2']:.2f}"
+        ):
+            problems.append(f"Fisher {key}: report {tasks} tasks, X² {x2}; recomputed {f['tasks']}, {f['chi2']:.2f}")
+        for n, a, b in zip(("p", "Holm", "BH"), (f["p"], f["holm"], f["bh"]), ps):
+            if f"{a:.2g}" != b and not close(a, float(b), 0.02):
+                problems.append(f"Fisher {key} {n}: report {b}, recomputed {a:.2g}")
+    problems += [f"Fisher {key}: in the report, not in the runs" for key in theirs_fisher]
+    finals = [r for r in rows if r["name"] == "final" and r["r0"]]
+    stated = power_ranges(text)
+    if finals and stated is None:
+        problems.append(f"{report}: no power statement of the final return's MDE")
+    elif finals and stated is not None:
+        plain, m, under = stated
+        mine_plain = [100 * r["mde"] / abs(r["r0"]) for r in finals]
+        mine_holm = [100 * r["mde_holm"] / abs(r["r0"]) for r in finals]
+        if m != len(rows) + len(fisher):
+            problems.append(f"power: report's family of {m} tests, recomputed {len(rows) + len(fisher)}")
+        for what, theirs, mine in (("unadjusted", plain, mine_plain), ("under Holm", under, mine_holm)):
+            if any(abs(t - v) > 0.51 for t, v in zip(theirs, (min(mine), max(mine)))):
+                problems.append(
+                    f"power {what}: report {theirs[0]}% to {theirs[1]}%, recomputed {min(mine):.1f}% to {max(mine):.1f}%"
+                )
     for r in rows:
         key = (r["task"], r["label"], r["name"])
         if key not in found:
@@ -270,7 +372,7 @@ def check(rows: list[dict], report: Path) -> list[str]:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("runs", type=Path, help="the sweep's folder of runs")
+    parser.add_argument("runs", type=Path, nargs="+", help="the folders (or run directories) the report was given")
     parser.add_argument("--sam-cost", type=float, required=True, help="the report's --sam-cost")
     parser.add_argument("--report", type=Path, help="a report.md to check against the recomputation")
     parser.add_argument("--seeds", default="", help="comma-separated seeds to keep (default: every seed)")
@@ -281,16 +383,20 @@ def main() -> int:
         parser.error(f"--seeds {args.seeds!r}: expected comma-separated integers, e.g. 2,3,4,5")
     if not args.sam_cost > 0:
         parser.error(f"--sam-cost {args.sam_cost}: expected a cost > 0 (one SAM step in plain ones)")
-    rows = tests(args.runs, args.sam_cost, seeds)
+    rows, fisher = tests(args.runs, args.sam_cost, seeds)
     if not rows:
-        print(f"{args.runs}: no task with a SAM arm beside radius 0", file=sys.stderr)
+        print(f"{' '.join(map(str, args.runs))}: no task with a SAM arm beside radius 0", file=sys.stderr)
         return 1
     print(table(rows), end="")
+    print("\n" + fisher_table(fisher), end="")
     if args.report:
-        problems = check(rows, args.report)
+        problems = check(rows, fisher, args.report)
         for p in problems:
             print(p, file=sys.stderr)
-        print(f"{len(rows)} tests checked against {args.report}: {len(problems)} mismatches")
+        print(
+            f"{len(rows)} tests and {len(fisher)} Fisher combinations checked against {args.report}: "
+            f"{len(problems)} mismatches"
+        )
         return 1 if problems else 0
     return 0
 

@@ -1,8 +1,10 @@
 # Issue 29, "add 1.25e-3 if the budget allows": the fourth arm, radius 1.25e-3 (the paper's
 # HumanoidBench radius), on spec.yaml's tasks, seeds and settings. It runs after spec.yaml's 30 runs
-# and pairs with their radius-0 runs (same sweep name, so the same folder):
+# and pairs with their radius-0 runs. A sweep name of its own keeps its runs in a folder of their own,
+# out of the main study's report and its family of tests (the four arms together: flatwm report
+# <runs>/online-cpu <runs>/online-cpu-extra):
 #   flatwm sweep docs/results/online-cpu/spec-extra.yaml --out <runs> --workers 2 --threads 1
-name: online-cpu
+name: online-cpu-extra
 agent: tdmpc2
 tasks: [dmc/walker-walk, dmc/cheetah-run]
 seeds: [1, 2, 3, 4, 5]

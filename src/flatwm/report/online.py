@@ -1,8 +1,9 @@
 """An online study's arms against radius 0: each SAM radius (and target) of an agent against the
 same agent at radius 0 on the same task, paired by seed, on the final return, the area under the
-learning curve, and both at equal compute; Fisher's combination over tasks, Holm and
-Benjamini-Hochberg over every test of the section, and the smallest difference the seeds could
-detect beside the paper's claimed improvements.
+learning curve, and both at equal compute; the mechanism's measures SAM is claimed to lower;
+Fisher's combination over tasks; Holm and Benjamini-Hochberg over every test of the section,
+Fisher's included; and the smallest difference the seeds could detect, unadjusted and under Holm,
+beside the paper's claimed improvements.
 
 Definitions (printed with the section):
 - an arm is (agent, SAM target, radius); radius 0 is the agent without SAM;
@@ -108,6 +109,7 @@ def _paired(values: list[tuple[float, float]], higher_is_better: bool) -> dict[s
         "p_one": p_one,
         "p_two": two_tailed(t, p_one),
         "mde": smallest_detectable_difference(a - b),
+        "differences": (a - b).tolist(),
     }
 
 
@@ -185,9 +187,11 @@ def mechanism(r: RunRecord, at_step: int | None) -> dict[str, tuple[float, int |
     """The run's measures of what SAM is claimed to improve, all lower-is-better, each with the step
     it was measured at: the value errors at evaluation step ``at_step`` (mean over its episodes),
     and from each diagnosis (``flatwm diagnose``: the end's ``diagnostics.json``, a kept
-    checkpoint's ``diagnostics_<step>.json``) per split the consistency loss, lambda_max, R1 at each
-    radius measured and the open-loop latent error at the longest horizon. Unreadable diagnoses are
-    left out (the Hessian section names them)."""
+    checkpoint's ``diagnostics_<step>.json``) per split lambda_max and R1 at each radius > 0
+    (flatness), and on the held-out splits the consistency loss and the open-loop latent error at
+    the longest horizon (generalisation). Not tested, as no claim of SAM's says they are lower: R1 at
+    radius 0 (the squared gradient norm) and the train split's loss and open-loop error (fit).
+    Unreadable diagnoses are left out (the Hessian section names them)."""
     out: dict[str, tuple[float, int | None]] = {}
     for key, name, _ in VALUE_MEASURES:
         errors = [v[key] for v in r.value_errors if int(v["step"]) == at_step and key in v]
@@ -206,12 +210,16 @@ def mechanism(r: RunRecord, at_step: int | None) -> dict[str, tuple[float, int |
             d.get("step"),
         )
         for split, m in sorted(d.get("splits", {}).items()):
-            for key, quantity in (("loss", "consistency loss"), ("lambda_max", "lambda_max")):
-                if key in m:  # a diagnosis from before a measure was added lacks it
-                    out[f"{split} {quantity} @{at}"] = m[key], step
+            held_out = split != "train"
+            # a diagnosis from before a measure was added lacks it
+            if held_out and "loss" in m:
+                out[f"{split} consistency loss @{at}"] = m["loss"], step
+            if "lambda_max" in m:
+                out[f"{split} lambda_max @{at}"] = m["lambda_max"], step
             for radius, v in sorted(m.get("r1", {}).items(), key=lambda kv: float(kv[0])):
-                out[f"{split} R1 r={radius} @{at}"] = v, step
-            if latent := m.get("open_loop", {}).get("latent"):
+                if float(radius) > 0:
+                    out[f"{split} R1 r={radius} @{at}"] = v, step
+            if held_out and (latent := m.get("open_loop", {}).get("latent")):
                 out[f"{split} open-loop k={len(latent)} @{at}"] = latent[-1], step
     return out
 
@@ -235,23 +243,33 @@ def mechanism_rows(records: list[RunRecord]) -> list[dict[str, Any]]:
 
 
 def rows(records: list[RunRecord], sam_cost: float | None = None) -> list[dict[str, Any]]:
-    """The section's tests: :func:`return_rows` then :func:`mechanism_rows`, with the two-tailed p
-    adjusted by Holm and Benjamini-Hochberg over all of them (one family: every test it reports)."""
-    out = return_rows(records, sam_cost) + mechanism_rows(records)
-    adjust_family(out, "p_two")
+    """The section's tests: :func:`return_rows`, :func:`mechanism_rows`, then :func:`fisher_rows`
+    of the returns, each with its p in ``p_family`` (a paired test's two-tailed p; Fisher's combined
+    p, one-tailed like the p it combines) adjusted by Holm and Benjamini-Hochberg over all of them:
+    one family, every test the section reports."""
+    tests = return_rows(records, sam_cost) + mechanism_rows(records)
+    out = tests + fisher_rows(tests)
+    for r in out:
+        if "p_two" in r or "chi2" in r:
+            r["p_family"] = r["p"] if "chi2" in r else r["p_two"]
+    adjust_family(out, "p_family")
+    m = sum("p_family" in r for r in out)
+    for r in out:
+        if "p_two" in r:  # the MDE at Holm's first step: two-tailed at 0.05 / m, one tail at 0.025 / m
+            r["mde_family"] = smallest_detectable_difference(r["differences"], alpha=0.025 / m)
     return out
 
 
 def fisher_rows(rows_: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per (arm, metric), Fisher's combination of the tasks' one-tailed p (the paper's)."""
+    """Per (arm, return metric), Fisher's combination of the tasks' one-tailed p (the paper's)."""
     groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
     for r in rows_:
-        if "p_one" in r and not math.isnan(r["t"]):
+        if "metric" in r and "p_one" in r and not math.isnan(r["t"]):
             groups[(r["arm"], r["metric"])].append(r)
     out = []
     for (arm, metric), rs in sorted(groups.items()):
         x, p = fisher_combined([r["p_one"] for r in rs])
-        out.append({"arm": arm, "metric": metric, "tasks": len(rs), "chi2": x, "p": p})
+        out.append({"arm": arm, "fisher": metric, "tasks": len(rs), "chi2": x, "p": p})
     return out
 
 
@@ -267,7 +285,7 @@ def _cells(r: dict[str, Any], value: str, difference: str) -> str:
     return (
         f"{r['seeds']} | {value.format(r['treated'])} | {value.format(r['control'])} | "
         f"{difference.format(r['difference'])} ({100 * r['rel']:+.1f}%) | {_fmt(r['p_one'], 2)} | "
-        f"{_fmt(r['p_two'], 2)} [{_fmt(r['p_two_holm'], 2)}; {_fmt(r['p_two_bh'], 2)}] | "
+        f"{_fmt(r['p_two'], 2)} [{_fmt(r['p_family_holm'], 2)}; {_fmt(r['p_family_bh'], 2)}] | "
         f"{value.format(r['mde'])} ({100 * rel_mde:.0f}%) |"
     )
 
@@ -277,8 +295,10 @@ def section(records: list[RunRecord], out: Path | None, paper_gains: list[float]
     table = rows(records, sam_cost)
     if not table:
         return ""
-    tested = [r for r in table if "p_two" in r]
-    counts = [sum(r[k] < 0.05 for r in tested) for k in ("p_two", "p_two_bh", "p_two_holm")]
+    family = [r for r in table if "p_family" in r]
+    tested = [r for r in family if "p_two" in r]
+    fisher = [r for r in table if "chi2" in r]
+    counts = [sum(r[k] < 0.05 for r in family) for k in ("p_family", "p_family_bh", "p_family_holm")]
     returns, measures = [r for r in table if "metric" in r], [r for r in table if "measure" in r]
     lines = [
         "## Each SAM arm against radius 0",
@@ -297,13 +317,14 @@ def section(records: list[RunRecord], out: Path | None, paper_gains: list[float]
         )
         + ". rel: the mean paired difference over radius 0's mean. p (one-tailed): the paired t-test in the "
         "paper's direction (returns: H1 the arm is higher; the mechanism's measures: H1 the arm is lower); "
-        "two-tailed p beside it, adjusted by Holm and by Benjamini-Hochberg over every test of this section, "
-        "returns and mechanism together. MDE: the smallest true difference a one-tailed paired t-test at 5% "
-        "detects with 80% power, given the observed paired spread.",
+        "two-tailed p beside it, adjusted by Holm and by Benjamini-Hochberg over every test of this section "
+        "(returns, mechanism and Fisher's combinations: one family). MDE: the smallest true difference a "
+        "one-tailed paired t-test at 5% detects with 80% power, given the observed paired spread (taken as the "
+        "true one: approximate with few seeds).",
         "",
-        f"{len(tested)} tests ({sum('metric' in r for r in tested)} of returns, "
-        f"{sum('measure' in r for r in tested)} of the mechanism): {counts[0]} with two-tailed p < 0.05, "
-        f"{counts[1]} survive BH, {counts[2]} survive Holm.",
+        f"{len(family)} tests ({sum('metric' in r for r in tested)} of returns, "
+        f"{sum('measure' in r for r in tested)} of the mechanism, {len(fisher)} Fisher combinations): "
+        f"{counts[0]} with p < 0.05 (paired tests two-tailed), {counts[1]} survive BH, {counts[2]} survive Holm.",
         "",
         "| task | arm | metric | step | seeds | arm | radius 0 | difference (rel) | p one-tailed | p two-tailed [Holm; BH] | MDE (rel) |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
@@ -327,28 +348,44 @@ def section(records: list[RunRecord], out: Path | None, paper_gains: list[float]
         ]
         for r in measures:
             lines.append(f"| {r['task']} | {r['arm']} | {r['measure']} | " + _cells(r, "{:.4g}", "{:+.3g}"))
-    fisher = fisher_rows(returns)
     if fisher:
-        lines += ["", "Fisher's combination of the one-tailed p over tasks, per arm and metric:", ""]
-        lines += ["| arm | metric | tasks | X² | p |", "|---|---|---|---|---|"]
-        lines += [
-            f"| {f['arm']} | {f['metric']} | {f['tasks']} | {f['chi2']:.2f} | {_fmt(f['p'], 2)} |" for f in fisher
-        ]
-    if paper_gains:
-        finals = [r["mde"] / abs(r["control"]) for r in tested if r.get("metric") == "final" and r["control"]]
         lines += [
             "",
-            f"**Power.** The paper's claimed improvements of the final return (its DMC table: TD-MPC2 + SAM over "
-            f"TD-MPC2) are {100 * min(paper_gains):+.0f}% to {100 * max(paper_gains):+.0f}% "
-            f"(mean {100 * float(np.mean(paper_gains)):+.0f}%). "
-            + (
-                f"These seeds could detect a final-return difference of {100 * min(finals):.0f}% to "
-                f"{100 * max(finals):.0f}% of radius 0's mean (80% power, one-tailed 5%): a claimed gain below "
-                "that is one these runs cannot confirm or rule out."
-                if finals
-                else ""
-            ),
+            "Fisher's combination of the one-tailed p over tasks, per arm and metric (the paper's; its p adjusted "
+            "in the section's family):",
+            "",
         ]
+        lines += ["| arm | metric | tasks | X² | p [Holm; BH] |", "|---|---|---|---|---|"]
+        lines += [
+            f"| {f['arm']} | {f['fisher']} | {f['tasks']} | {f['chi2']:.2f} | {_fmt(f['p'], 2)} "
+            f"[{_fmt(f['p_family_holm'], 2)}; {_fmt(f['p_family_bh'], 2)}] |"
+            for f in fisher
+        ]
+    finals = [r for r in tested if r.get("metric") == "final" and r["control"]]
+    if finals or paper_gains:
+        power = "**Power.** "
+        if finals:
+            plain = [r["mde"] / abs(r["control"]) for r in finals]
+            holm = [r["mde_family"] / abs(r["control"]) for r in finals]
+            power += (
+                f"These seeds could detect a final-return difference of {100 * min(plain):.0f}% to "
+                f"{100 * max(plain):.0f}% of radius 0's mean (80% power, one-tailed 5%), and under Holm over the "
+                f"{len(family)} tests (its first step: p < 0.05 / {len(family)}) one of {100 * min(holm):.0f}% to "
+                f"{100 * max(holm):.0f}%. "
+            )
+        if paper_gains:
+            power += (
+                f"The paper's claimed improvements of the final return (its DMC table: TD-MPC2 + SAM over TD-MPC2 "
+                f"on humanoid and dog tasks after 2M steps, not these tasks or budgets) are "
+                f"{100 * min(paper_gains):+.0f}% to {100 * max(paper_gains):+.0f}% "
+                f"(mean {100 * float(np.mean(paper_gains)):+.0f}%)"
+                + (
+                    ": a claimed gain below the detectable difference is one these runs cannot confirm or rule out."
+                    if finals
+                    else "."
+                )
+            )
+        lines += ["", power.strip()]
     if out is not None:
         try:
             from flatwm.report.plots import learning_curves

@@ -182,7 +182,8 @@ def _paired_table(rows: list[dict[str, Any]], treated: str, control: str, quanti
         return []
     lines = [
         "",
-        f"{quantity}, {treated} against {control}, paired by seed (one-tailed: {treated} {better}):",
+        f"{quantity}, {treated} against {control}, paired by seed (one-tailed: {treated} {better}; p not "
+        "adjusted for multiplicity, descriptive where a study names its family elsewhere):",
         "",
         f"| task | {treated} rho | mean difference ({treated} - {control}) | t | p | seeds |",
         "|---|---|---|---|---|---|",
