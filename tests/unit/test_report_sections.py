@@ -45,6 +45,7 @@ def run(
     (d / "train.csv").write_text(f"step,steps_per_second\n500,{2 * sps}\n1000,{sps}\n")
     if lam is not None:
         split = {
+            "loss": lam / 1e6,
             "lambda_max": lam,
             "per_batch_spread": {"mean": 2 * lam, "std": 1.0, "min": lam, "max": 3 * lam},
             "open_loop": {"windows": 8, "latent": [lam / 1e4, lam / 1e3], "reward": [0.1, 0.2]},
@@ -102,6 +103,9 @@ def test_hessian_value_error_and_overhead(runs: Path, tmp_path: Path) -> None:
     t, p = paired_t_test([142.0, 144.0], [91.0, 94.0])
     assert f"| dmc/humanoid-run | 0.001 | -50.5 | {t:.2f} | {p:.3f} | 2 |" in text
     assert "lambda_max on the train split, tdmpc2_sam against tdmpc2, paired by seed" in text
+    # each split's loss at the diagnosed weights, per arm (descriptive): lambda_max / 1e6 by construction
+    assert "### The loss at the diagnosed weights" in text
+    assert f"| dmc/humanoid-run | train | tdmpc2 | 0 | 2 | 0.000143 ± {sem([0.000142, 0.000144]):.2g} |" in text
     # the open-loop latent error at its longest horizon (k = 2 here): lambda_max / 1000 by construction
     assert "### Open-loop latent error at k = 2" in text
     assert f"| dmc/humanoid-run | train | tdmpc2 | 0 | 2 | 0.143 ± {sem([0.142, 0.144]):.2g} |" in text

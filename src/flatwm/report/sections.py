@@ -281,6 +281,7 @@ def hessian_section(
         "lambda_max on the {split} split",
         "flatter",
     )
+    lines += _loss_lines(found, splits)
     lines += _open_loop_lines(found, splits, treated, control)
     lines += _r1_lines(found, splits, treated, control)
     lines += _theorem_lines(found, treated, control)
@@ -292,6 +293,32 @@ def hessian_section(
             "run `flatwm diagnose` on their checkpoints again."
         )
     return "\n".join(lines + torn) + "\n"
+
+
+def _loss_lines(
+    found: dict[tuple[str, str, float], list[tuple[RunRecord, dict[str, Any]]]], splits: list[str]
+) -> list[str]:
+    """Each split's loss (the one whose curvature the table above measures) per arm, descriptive:
+    how well each arm fits its replay and the held-out data, beside how flat its minimum is."""
+    rows = [
+        f"| {task} | {split} | {method} | {rho:g} | {len(values)} | {_spread_small(values)} |"
+        for split in splits
+        for (task, method, rho), group in sorted(found.items())
+        if (values := [d["splits"][split]["loss"] for _, d in group if "loss" in d["splits"].get(split, {})])
+    ]
+    if not rows:
+        return []
+    return [
+        "",
+        "### The loss at the diagnosed weights",
+        "",
+        "Each split's loss, the one whose curvature is measured (descriptive: a flatter minimum that fits its "
+        "replay less well, or the held-out data better, shows here).",
+        "",
+        "| task | split | method | rho | runs | loss (mean ± SEM) |",
+        "|---|---|---|---|---|---|",
+        *rows,
+    ]
 
 
 def _open_loop_lines(
