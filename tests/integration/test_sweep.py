@@ -86,6 +86,7 @@ def test_local_sweep_isolates_failures_skips_and_resumes(tmp_path: Path, monkeyp
             assert "unknown task 'dmc/no-such-task'" in (r.run_dir / "failure.txt").read_text()
         else:
             assert run_state(r) == "complete" and (r.run_dir / "eval.csv").exists()
+            assert json.loads((r.run_dir / "meta.json").read_text())["complete"] is True
     status = json.loads((tmp_path / "tiny" / "status.json").read_text())
     assert sorted(s["status"] for s in status) == ["complete", "complete", "failed", "failed"]
     assert len(seen) == 4
@@ -95,6 +96,7 @@ def test_local_sweep_isolates_failures_skips_and_resumes(tmp_path: Path, monkeyp
     interrupted = good[0]
     stamp = (interrupted.run_dir / "eval.csv").read_text()
     interrupt_after_checkpoint(interrupted, monkeypatch, at_update=120)
+    assert json.loads((interrupted.run_dir / "meta.json").read_text())["complete"] is False
     again = run_local(good, workers=1, threads_per_run=1)
     assert sorted(o.status for o in again) == ["complete", "skipped"]
     assert (interrupted.run_dir / "eval.csv").read_text().split("\n")[0] == stamp.split("\n")[0]

@@ -281,3 +281,25 @@ def test_two_runs_of_one_arm_with_one_seed_are_refused(records: list, tmp_path: 
     run(tmp_path / "again", "dmc/walker-walk", 1e-2, 2, (1.0, 2.0, 3.0))
     with pytest.raises(ValueError, match=r"dmc/walker-walk tdmpc2_sam\[dynamics\] rho=0.01: several runs share a seed"):
         rows(records + load_runs([tmp_path / "again"]))
+
+
+def test_a_task_whose_runs_share_no_step_still_has_its_mechanism_tested_in_both(tmp_path: Path) -> None:
+    """One run started but not evaluated yet (no eval.csv): the task's return tests go, in the report
+    and in check_returns.py alike, and its diagnosed measures are still tested, in one family; one
+    task, so no Fisher combination (it would be that task's test again)."""
+    for seed in (1, 2, 3):
+        for rho, lam in ((0.0, 4.0 + seed), (1e-2, 2.0 + seed**2 / 4)):
+            run(tmp_path, "dmc/walker-walk", rho, seed, (1.0, 50.0 + seed, 100.0 + seed))
+            _diagnose(tmp_path / f"dmc-walker-walk-{rho}-{seed}", lam)
+    (tmp_path / "dmc-walker-walk-0.0-3" / "eval.csv").unlink()
+    records = load_runs([tmp_path])
+    table = rows(records, sam_cost=1.09)
+    assert not [r for r in table if "metric" in r] and not [r for r in table if "chi2" in r]
+    assert {r["measure"] for r in table if "p_two" in r} == {
+        f"{split} {q} @end" for split in ("train", "common") for q in ("lambda_max", "R1 r=0.01")
+    } | {"common consistency loss @end", "common open-loop k=16 @end", "abs(V - V-hat) @0"}
+    (tmp_path / "report.md").write_text(section(records, None, paper_dmc_gains(), sam_cost=1.09))
+    done = _check(tmp_path, 1.09, tmp_path / "report.md")
+    assert done.returncode == 0 and "7 tests and 0 Fisher combinations checked" in done.stdout, (
+        done.stdout + done.stderr
+    )

@@ -19,6 +19,7 @@ from flatwm.report.stats import (
     relative_gains,
     sem,
     stratified_bootstrap_ci,
+    t_quantile,
 )
 
 scipy_stats = pytest.importorskip("scipy.stats")
@@ -148,3 +149,11 @@ def test_atari_aggregates_on_tiny_arrays() -> None:
     assert again == (point, lo, hi)
     constant = np.ones((4, 2))
     assert stratified_bootstrap_ci(constant, AGGREGATES["mean"], np.random.default_rng(2), reps=50) == (1.0, 1.0, 1.0)
+
+
+@pytest.mark.parametrize(("q", "df"), [(1 - 0.025 / 80, 1), (0.025 / 80, 1), (1 - 1e-6, 2), (0.8, 4), (0.5, 1)])
+def test_t_quantile_matches_scipy_in_the_far_tails(q: float, df: int) -> None:
+    """The MDE at Holm's first step over a large family needs quantiles past +-1000 with one degree
+    of freedom (2 seeds): a fixed bracket clipped them there."""
+    scipy_stats = pytest.importorskip("scipy.stats")
+    assert t_quantile(q, df) == pytest.approx(scipy_stats.t.ppf(q, df), rel=1e-7, abs=1e-6)

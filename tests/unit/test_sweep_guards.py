@@ -181,3 +181,21 @@ def test_a_committed_online_study_is_skipped_not_cleared_and_trained_again(
         with pytest.raises(FileExistsError, match="no checkpoint to resume from"):
             plan_start(cfg, done[0].run_dir)
     assert kept() == before
+
+
+def test_meta_json_says_whether_logs_without_a_checkpoint_are_a_whole_run(tmp_path: Path) -> None:
+    """Runs since meta.json's ``complete``: it decides, where train.csv alone would misjudge (a last
+    row short of the budget when ``steps`` ends mid-episode; a last row logged before a final save
+    that never came); runs from before it are judged by train.csv."""
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "config.json").write_text(json.dumps({"steps": 1250, "checkpoint_freq": 500}))
+    (run_dir / "train.csv").write_text("step,episode_reward\n500,1.0\n1000,2.0\n")
+    assert examine(run_dir)[0] == "kept"  # no meta.json's word: short of the budget, past a checkpoint
+    (run_dir / "meta.json").write_text(json.dumps({"complete": True}))
+    assert examine(run_dir)[0] == "complete"
+    (run_dir / "train.csv").write_text("step,episode_reward\n500,1.0\n1000,2.0\n1250,3.0\n")
+    (run_dir / "meta.json").write_text(json.dumps({"complete": False}))
+    assert examine(run_dir)[0] == "kept"  # logged to the budget, but the run never finished
+    (run_dir / "meta.json").write_text('{"compl')  # torn: train.csv decides
+    assert examine(run_dir)[0] == "complete"

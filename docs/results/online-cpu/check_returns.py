@@ -55,8 +55,15 @@ Arm = tuple[str, str, float]
 def load(roots: list[Path], seeds: set[int] | None = None) -> dict[str, dict[Arm, dict[int, Path]]]:
     """task -> arm -> seed -> run directory, of ``seeds`` (all where None)."""
     runs: dict[str, dict[Arm, dict[int, Path]]] = defaultdict(lambda: defaultdict(dict))
-    for path in sorted({p for root in roots for p in root.rglob("eval.csv")}):
-        config = json.loads((path.parent / "config.json").read_text())
+    # a run is a directory with a config.json, as the report reads them, evaluated yet or not
+    for path in sorted(
+        {
+            p
+            for root in roots
+            for p in ([root / "config.json"] if (root / "config.json").exists() else root.rglob("config.json"))
+        }
+    ):
+        config = json.loads(path.read_text())
         sam = config.get("sam") or {}
         rho = float(sam.get("rho") or 0.0)
         arm = (config["agent"], str(sam.get("target", "")) if rho else "", rho)
@@ -68,6 +75,8 @@ def load(roots: list[Path], seeds: set[int] | None = None) -> dict[str, dict[Arm
 
 
 def returns(run: Path) -> dict[int, float]:
+    if not (run / "eval.csv").exists():
+        return {}
     with (run / "eval.csv").open() as f:
         return {int(r["step"]): float(r["episode_reward"]) for r in csv.DictReader(f)}
 
@@ -183,28 +192,33 @@ def tests(roots: list[Path], cost: float, seeds: set[int] | None = None) -> tupl
         at_step = max(set.intersection(*valued), default=None)
         for arm, by_seed in sorted(curves.items()):
             base = (arm[0], "", 0.0)
-            if arm[2] == 0 or base not in arms or not steps:
+            if arm[2] == 0 or base not in arms:
                 continue
-            first, last = steps[0], steps[-1]
-            pairs = [(by_seed[s], curves[base][s]) for s in sorted(by_seed) if s in curves[base]]
-            # the compute both spent, [first, last] x cost, on each one's own step axis; written out, not
-            # as (first * cost) / cost, which rounds below ``first`` and leaves the window (cost 1.09)
-            arm_window, base_window = (
-                ((first, last / cost), (first * cost, last))
-                if cost >= 1
-                else ((first / cost, last), (first, last * cost))
-            )
-            for metric in METRICS:
-                if metric == "final":
-                    values = [(a[last], b[last]) for a, b in pairs]
-                elif metric == "auc":
-                    values = [(mean_over(a, steps, first, last), mean_over(b, steps, first, last)) for a, b in pairs]
-                elif metric == "final_equal_compute":
-                    values = [(read_at(a, last / cost), b[last]) for a, b in pairs]
-                else:
-                    values = [(mean_over(a, steps, *arm_window), mean_over(b, steps, *base_window)) for a, b in pairs]
-                if test := paired(values, higher=True):
-                    rows.append({"task": task, "label": label(arm), "name": metric, "metric": True} | test)
+            if steps:  # the returns; the mechanism below is tested whether or not the runs share a step
+                first, last = steps[0], steps[-1]
+                pairs = [(by_seed[s], curves[base][s]) for s in sorted(by_seed) if s in curves[base]]
+                # the compute both spent, [first, last] x cost, on each one's own step axis; written out, not
+                # as (first * cost) / cost, which rounds below ``first`` and leaves the window (cost 1.09)
+                arm_window, base_window = (
+                    ((first, last / cost), (first * cost, last))
+                    if cost >= 1
+                    else ((first / cost, last), (first, last * cost))
+                )
+                for metric in METRICS:
+                    if metric == "final":
+                        values = [(a[last], b[last]) for a, b in pairs]
+                    elif metric == "auc":
+                        values = [
+                            (mean_over(a, steps, first, last), mean_over(b, steps, first, last)) for a, b in pairs
+                        ]
+                    elif metric == "final_equal_compute":
+                        values = [(read_at(a, last / cost), b[last]) for a, b in pairs]
+                    else:
+                        values = [
+                            (mean_over(a, steps, *arm_window), mean_over(b, steps, *base_window)) for a, b in pairs
+                        ]
+                    if test := paired(values, higher=True):
+                        rows.append({"task": task, "label": label(arm), "name": metric, "metric": True} | test)
             both = [s for s in sorted(by_seed) if s in arms[base]]
             mine = [(measures(arms[arm][s], at_step), measures(arms[base][s], at_step)) for s in both]
             for name in sorted({k for a, b in mine for k in a if k in b}):
@@ -219,6 +233,8 @@ def tests(roots: list[Path], cost: float, seeds: set[int] | None = None) -> tupl
             combined[(r["label"], r["name"])].append(r["p_one"])
     fisher = []
     for (lab, metric), ps in sorted(combined.items()):
+        if len(ps) < 2:  # one task: its own test again, as the report leaves it out
+            continue
         x2 = -2 * sum(math.log(p) if p > 0 else -math.inf for p in ps)
         fisher.append({"label": lab, "name": metric, "tasks": len(ps), "chi2": x2, "p": stats.chi2.sf(x2, 2 * len(ps))})
     family = [r["p_two"] for r in rows] + [f["p"] for f in fisher]

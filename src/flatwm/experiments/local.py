@@ -87,7 +87,7 @@ def examine(run_dir: Path, updates: int | None = None) -> tuple[str, str]:
             done = loop["complete"] and (updates is None or int(loop["update"]) >= updates)
             return ("complete" if done else "resumable"), ""
         except UNREADABLE as err:
-            return "unreadable", f"{unreadable(path, err)} (kept: move or delete it to run again)"
+            return "unreadable", f"{unreadable(path, err)} (kept: move the run directory away to run it again)"
     return ("failed" if (run_dir / "failure.txt").exists() else "new"), ""
 
 
@@ -357,7 +357,7 @@ def split_done(runs: list[Run], report: Callable[[Outcome, int, int], None] | No
 # what a summary says of the runs in each status that is not a success
 NOT_DONE = {
     "failed": "failed (tracebacks in failure.txt)",
-    "attention": "need attention (an unreadable checkpoint, kept)",
+    "attention": "need attention (an unreadable checkpoint, or logs whose checkpoint is gone; kept)",
     "locked": "left alone (another process holds the run's lock)",
     "stopped": "stopped (run the sweep again to go on)",
 }

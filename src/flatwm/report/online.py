@@ -261,13 +261,16 @@ def rows(records: list[RunRecord], sam_cost: float | None = None) -> list[dict[s
 
 
 def fisher_rows(rows_: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per (arm, return metric), Fisher's combination of the tasks' one-tailed p (the paper's)."""
+    """Per (arm, return metric) tested on two tasks or more, Fisher's combination of the tasks'
+    one-tailed p (the paper's)."""
     groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
     for r in rows_:
         if "metric" in r and "p_one" in r and not math.isnan(r["t"]):
             groups[(r["arm"], r["metric"])].append(r)
     out = []
     for (arm, metric), rs in sorted(groups.items()):
+        if len(rs) < 2:  # over one task it is that task's test again, counted twice in the family
+            continue
         x, p = fisher_combined([r["p_one"] for r in rs])
         out.append({"arm": arm, "fisher": metric, "tasks": len(rs), "chi2": x, "p": p})
     return out

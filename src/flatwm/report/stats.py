@@ -71,7 +71,11 @@ def t_quantile(q: float, df: int) -> float:
     """The ``q`` quantile of Student's t with ``df`` degrees of freedom (bisection on :func:`_t_sf`)."""
     if not (0 < q < 1 and df >= 1):
         raise ValueError(f"t_quantile needs 0 < q < 1 and df >= 1, got q={q!r}, df={df!r}")
-    lo, hi = -1e3, 1e3
+    lo, hi = -1.0, 1.0
+    while 1 - _t_sf(hi, df) < q:  # far tails (one degree of freedom, tiny alpha) lie beyond any fixed bracket
+        lo, hi = hi, 2 * hi
+    while 1 - _t_sf(lo, df) > q:
+        lo, hi = 2 * lo, lo
     for _ in range(200):
         mid = (lo + hi) / 2
         lo, hi = (mid, hi) if 1 - _t_sf(mid, df) < q else (lo, mid)

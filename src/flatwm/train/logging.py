@@ -45,19 +45,24 @@ def last_logged(path: Path, key: str) -> int:
 
 def kept_logs(run_dir: Path) -> tuple[str, str]:
     """What an online run's directory holds when its checkpoint is gone (a committed study keeps only
-    its CSV and JSON files; a user may delete checkpoints for space), from ``train.csv`` and
-    ``config.json``: ``("complete", why)`` where train.csv reached the budget (the loops log the last
-    episode after the final evaluation), ``("kept", why)`` where it logged past the first periodic
-    checkpoint (so the run had one, since deleted: it can neither resume nor start again without
-    clearing its logs), else ``("", "")``: a run that died before its first checkpoint, or none."""
+    its CSV and JSON files; a user may delete checkpoints for space): ``("complete", why)`` where the
+    run finished, ``("kept", why)`` where it logged past its first periodic checkpoint without
+    finishing (it had a checkpoint, since deleted: it can neither resume nor start again without
+    clearing its logs), else ``("", "")``: a run that died before its first checkpoint, or none.
+    Finished: meta.json's ``complete`` where the run wrote one; for runs from before it did,
+    train.csv reaching the budget (the loops log the last episode after the final evaluation)."""
     try:
         cfg = json.loads((run_dir / "config.json").read_text())
         steps, every = int(cfg["steps"]), int(cfg.get("checkpoint_freq", 0))
     except (OSError, ValueError, KeyError, TypeError):
         return "", ""
+    try:
+        complete = json.loads((run_dir / "meta.json").read_text()).get("complete")
+    except (OSError, ValueError, AttributeError):
+        complete = None
     step = last_logged(run_dir / "train.csv", "step")
-    if steps > 0 and step >= steps:
-        return "complete", f"{run_dir} holds a complete run kept without its checkpoint (train.csv reaches step {steps})"
+    if complete is True or (complete is None and steps > 0 and step >= steps):
+        return "complete", f"{run_dir} holds a complete run kept without its checkpoint (train.csv to step {step})"
     if every > 0 and step >= every:
         return "kept", (
             f"{run_dir}: its train.csv reaches step {step} of {steps} but it holds no checkpoint to resume from "

@@ -111,7 +111,10 @@ def read_meta(run_dir: Path) -> dict[str, Any]:
 
 
 def write_meta(run_dir: Path, meta: dict[str, Any]) -> None:
-    (run_dir / "meta.json").write_text(json.dumps(meta, indent=2, default=str) + "\n")
+    """Write meta.json whole or not at all: a kill mid-write leaves the previous one."""
+    partial = run_dir / "meta.json.tmp"
+    partial.write_text(json.dumps(meta, indent=2, default=str) + "\n")
+    partial.replace(run_dir / "meta.json")
 
 
 def write_run_files(run_dir: Path, cfg: RunConfig, device: torch.device, extra: dict[str, Any]) -> None:

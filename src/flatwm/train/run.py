@@ -18,7 +18,7 @@ from flatwm.train import checkpoint
 from flatwm.train.allocator import keep_freed_memory
 from flatwm.train.lock import hold_run_lock
 from flatwm.train.logging import kept_logs
-from flatwm.train.loop import Trainer, write_run_files
+from flatwm.train.loop import Trainer, read_meta, write_meta, write_run_files
 from flatwm.train.seeding import set_seed
 from flatwm.train.stream import StreamTrainer
 from flatwm.train.video import check_can_record
@@ -94,6 +94,7 @@ RUN_FILES = (
     "value_error.csv",
     "offline.csv",
     "final.json",
+    "meta.json.tmp",
     checkpoint.CHECKPOINT + ".tmp",
 )
 # the logs whose presence says a run got as far as measuring something
@@ -167,8 +168,12 @@ def train(cfg: Any) -> Path:
             if start == "resume":
                 trainer.restore()
             else:
-                write_run_files(run_dir, cfg, device, {"description": module.describe(cfg, env, agent)})
+                # "complete" says, once the checkpoint is gone, whether the logs are a whole run
+                write_run_files(
+                    run_dir, cfg, device, {"description": module.describe(cfg, env, agent), "complete": False}
+                )
             trainer.train()
+            write_meta(run_dir, read_meta(run_dir) | {"complete": True})
     finally:
         env.close()
     return run_dir
