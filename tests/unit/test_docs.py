@@ -161,11 +161,13 @@ def test_the_online_studys_cost_table_sums_the_runs_own_wall_times(tmp_path: Pat
     counted apart, not as finished."""
     pytest.importorskip("torch")
     study = RESULTS / "online-cpu"
-    out = _output(study / "cost.py", study / "runs" / "online-cpu")
+    # the pilot's three runs (radius 0, seed 1), apart from the study's runs committed beside them
+    for run in sorted((study / "runs" / "online-cpu").glob("*/tdmpc2/_/seed1-*")):
+        shutil.copytree(run, tmp_path / "runs" / run.relative_to(study / "runs" / "online-cpu"))
+    out = _output(study / "cost.py", tmp_path / "runs")
     assert "| dmc/walker-walk | radius 0 | 1 | 85 min (85-85) | 0.39 s | 104 s | 1.4 |" in out
     assert "| dmc/finger-spin | radius 0 | 1 | 125 min (125-125) | 0.55 s | 148 s | 2.1 |" in out
     assert "Finished runs: 3, 4.9 core-hours; unfinished: 0" in out
-    shutil.copytree(study / "runs" / "online-cpu", tmp_path / "runs")
     train = next((tmp_path / "runs").rglob("dmc-walker-walk/*/*/*/train.csv"))
     rows = train.read_text().splitlines()
     train.write_text("\n".join(rows[:-4]) + "\n")  # its last four episodes not yet run

@@ -146,8 +146,12 @@ def test_a_committed_online_study_is_skipped_not_cleared_and_trained_again(
     them: the sweep skips the complete ones, and keeps, unstarted, one whose checkpoint is gone
     mid-run; before, both counted as new, and starting them cleared their logs."""
     runs = {r.run_dir.name: r for r in expand(load_spec(ONLINE_CPU / "spec.yaml"), tmp_path)}
-    committed = sorted((ONLINE_CPU / "runs" / "online-cpu").glob("dmc-*-run/*/*/seed1-*"))
-    committed += sorted((ONLINE_CPU / "runs" / "online-cpu").glob("dmc-walker-walk/*/*/seed1-*"))
+    # the pilot's two runs of the study's tasks (radius 0, seed 1), among the study's committed runs
+    committed = [
+        run
+        for task in ("dmc-walker-walk", "dmc-cheetah-run")
+        for run in sorted((ONLINE_CPU / "runs" / "online-cpu" / task / "tdmpc2" / "_").glob("seed1-*"))
+    ]
     assert len(committed) == 2
     for source in committed:
         shutil.copytree(source, runs[source.name].run_dir)
