@@ -401,7 +401,10 @@ def main() -> int:
         parser.error(f"--sam-cost {args.sam_cost}: expected a cost > 0 (one SAM step in plain ones)")
     rows, fisher = tests(args.runs, args.sam_cost, seeds)
     if not rows:
-        print(f"{' '.join(map(str, args.runs))}: no task with a SAM arm beside radius 0", file=sys.stderr)
+        print(
+            f"{' '.join(map(str, args.runs))}: no paired test: no task has a SAM arm and radius 0 on two seeds or more",
+            file=sys.stderr,
+        )
         return 1
     print(table(rows), end="")
     print("\n" + fisher_table(fisher), end="")
