@@ -121,6 +121,16 @@ def test_a_run_of_short_episodes_makes_its_updates_evaluates_on_cadence_and_evic
     assert evals == [("16", "16"), ("32", "32")]
 
 
+def assert_same_run(cut: Path, whole: Path) -> None:
+    """The run in ``cut`` ended as the one in ``whole``: its logs row for row, every network's final weights."""
+    for name in ("eval.csv", "value_error.csv", "train.csv"):
+        assert rows(cut / name) == rows(whole / name), name
+    wa = checkpoint.load(whole / checkpoint.CHECKPOINT)["agent"]
+    wb = checkpoint.load(cut / checkpoint.CHECKPOINT)["agent"]
+    for part in ("model", "actor", "critic", "slow_critic"):
+        assert all(torch.equal(wa[part][k], wb[part][k]) for k in wa[part]), part
+
+
 @pytest.mark.parametrize("how", ["killed", "preempted"])
 def test_killed_or_preempted_run_resumes_to_the_same_result(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, sam_off_run: Path, how: str
@@ -151,12 +161,7 @@ def test_killed_or_preempted_run_resumes_to_the_same_result(
         record = json.loads((cut / "preempted.json").read_text())
         assert saved == record["step"] == 40 and record["mid_episode"] and record["signal"] == "SIGTERM"
     train(config(cut, resume=True, **settings))
-    for name in ("eval.csv", "value_error.csv", "train.csv"):
-        assert rows(cut / name) == rows(whole / name), name
-    wa = checkpoint.load(whole / checkpoint.CHECKPOINT)["agent"]
-    wb = checkpoint.load(cut / checkpoint.CHECKPOINT)["agent"]
-    for part in ("model", "actor", "critic", "slow_critic"):
-        assert all(torch.equal(wa[part][k], wb[part][k]) for k in wa[part]), part
+    assert_same_run(cut, whole)
     with pytest.raises(ValueError, match="differs from the checkpoint"):
         train(config(cut, resume=True, **{**settings, "model_lr": 1e-3}))
 
@@ -183,12 +188,7 @@ def test_preempted_during_the_last_evaluation_resumes_to_the_same_result(
     assert not (cut / "eval.csv").exists() or rows(cut / "eval.csv") == []
     assert not json.loads((cut / "preempted.json").read_text())["mid_episode"]
     train(config(cut, resume=True, **RESUMABLE))
-    for name in ("eval.csv", "value_error.csv", "train.csv"):
-        assert rows(cut / name) == rows(sam_off_run / name), name
-    wa = checkpoint.load(sam_off_run / checkpoint.CHECKPOINT)["agent"]
-    wb = checkpoint.load(cut / checkpoint.CHECKPOINT)["agent"]
-    for part in ("model", "actor", "critic", "slow_critic"):
-        assert all(torch.equal(wa[part][k], wb[part][k]) for k in wa[part]), part
+    assert_same_run(cut, sam_off_run)
 
 
 def test_cli_describes_the_published_agent_and_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

@@ -81,14 +81,13 @@ def examine(run_dir: Path, updates: int | None = None) -> tuple[str, str]:
         kept, why = kept_logs(run_dir)  # an online one: its logs say whether it finished
         if kept:
             return kept, why
-    if path.exists():
-        try:
-            loop = checkpoint.load(path, mmap=True)["loop"]
-            done = loop["complete"] and (updates is None or int(loop["update"]) >= updates)
-            return ("complete" if done else "resumable"), ""
-        except UNREADABLE as err:
-            return "unreadable", f"{unreadable(path, err)} (kept: move the run directory away to run it again)"
-    return ("failed" if (run_dir / "failure.txt").exists() else "new"), ""
+        return ("failed" if (run_dir / "failure.txt").exists() else "new"), ""
+    try:
+        loop = checkpoint.load(path, mmap=True)["loop"]
+        done = loop["complete"] and (updates is None or int(loop["update"]) >= updates)
+        return ("complete" if done else "resumable"), ""
+    except UNREADABLE as err:
+        return "unreadable", f"{unreadable(path, err)} (kept: move the run directory away to run it again)"
 
 
 def run_state(run: Run) -> str:
