@@ -21,7 +21,7 @@ import torch
 pytest.importorskip("dm_control")
 pytest.importorskip("gymnasium")
 
-from tiny import TINY_SHORT, TINY_TDMPC2, episodes_cut_at, rows, run_config  # noqa: E402
+from tiny import TINY_SHORT, TINY_TDMPC2, assert_same_run, episodes_cut_at, rows, run_config  # noqa: E402
 
 from flatwm import __version__, cli  # noqa: E402
 from flatwm.agents.tdmpc2 import TDMPC2Agent, TDMPC2Config  # noqa: E402
@@ -56,14 +56,6 @@ def short(run_dir: Path, **overrides: object) -> TDMPC2Config:
 
 def final_weights(run_dir: Path) -> dict[str, torch.Tensor]:
     return checkpoint.load(run_dir / checkpoint.CHECKPOINT)["agent"]["model"]
-
-
-def assert_same_run(cut: Path, whole: Path) -> None:
-    """The run in ``cut`` ended as the one in ``whole``: its logs row for row, its final weights."""
-    for name in ("eval.csv", "train.csv", "value_error.csv"):
-        assert rows(cut / name) == rows(whole / name), name
-    wa, wb = final_weights(whole), final_weights(cut)
-    assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -205,7 +197,7 @@ def test_killed_run_resumes_to_the_same_result(
     # 80 was behind the resumed run (step 100): a copy now would hold a later step, so none is kept
     assert not (cut / "checkpoint_80.pt").exists()
     assert "keep_checkpoints [80]: the run had passed them when it resumed (step 100)" in capsys.readouterr().err
-    assert_same_run(cut, whole)
+    assert_same_run(cut, whole, ("model",))
     with pytest.raises(ValueError, match="differs from the checkpoint"):
         train(short(cut, resume=True, lr=1e-3))
 
@@ -315,7 +307,7 @@ def test_preempted_mid_episode_on_dmc_resumes_to_the_same_result(
     record = json.loads((cut / "preempted.json").read_text())
     assert record["signal"] == "SIGTERM" and record["step"] == 131 and record["mid_episode"]
     train(config(cut, **keys, resume=True))
-    assert_same_run(cut, whole)
+    assert_same_run(cut, whole, ("model",))
 
 
 def test_preempted_during_an_evaluation_resumes_to_the_same_result(
@@ -344,7 +336,7 @@ def test_preempted_during_an_evaluation_resumes_to_the_same_result(
     assert saved["loop"]["eval_next"] and not saved["loop"]["mid_episode"]
     assert [r["step"] for r in rows(cut / "eval.csv")] == ["0"]  # the abandoned evaluation logged nothing
     train(config(cut, **keys, resume=True))
-    assert_same_run(cut, whole)
+    assert_same_run(cut, whole, ("model",))
 
 
 def test_preempted_on_a_gym_task_checkpoints_at_the_episode_end(
@@ -359,7 +351,7 @@ def test_preempted_on_a_gym_task_checkpoints_at_the_episode_end(
     cut = tmp_path / "cut"
     assert not checkpoint.load(cut / checkpoint.CHECKPOINT)["loop"]["mid_episode"]
     train(short(cut, resume=True))
-    assert_same_run(cut, short_run)
+    assert_same_run(cut, short_run, ("model",))
 
 
 def test_a_preempt_signal_that_cannot_be_caught_is_refused() -> None:

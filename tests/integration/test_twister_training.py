@@ -16,7 +16,7 @@ import torch
 
 pytest.importorskip("ale_py")
 
-from tiny import episodes_cut_at, rows, run_config  # noqa: E402
+from tiny import assert_same_run, episodes_cut_at, rows, run_config  # noqa: E402
 
 from flatwm.agents.twister import TwisterAgent, TwisterConfig, make_agent  # noqa: E402
 from flatwm.envs.atari import AtariEnv  # noqa: E402
@@ -47,6 +47,9 @@ TINY = {
 # Pong's episodes (cut at 100 steps) outlast these runs: the prefill of 20 windows of 16 is the reset
 # and 34 steps, the 34th trained on, so a run of `steps` trained steps ends at env_step steps + 33
 PREFILL_STEPS = 20 + 16 - 3
+
+# every network a resumed run must restore, compared bit for bit
+TWISTER_PARTS = ("model", "actor", "critic", "slow_critic")
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -121,16 +124,6 @@ def test_a_run_of_short_episodes_makes_its_updates_evaluates_on_cadence_and_evic
     assert evals == [("16", "16"), ("32", "32")]
 
 
-def assert_same_run(cut: Path, whole: Path) -> None:
-    """The run in ``cut`` ended as the one in ``whole``: its logs row for row, every network's final weights."""
-    for name in ("eval.csv", "value_error.csv", "train.csv"):
-        assert rows(cut / name) == rows(whole / name), name
-    wa = checkpoint.load(whole / checkpoint.CHECKPOINT)["agent"]
-    wb = checkpoint.load(cut / checkpoint.CHECKPOINT)["agent"]
-    for part in ("model", "actor", "critic", "slow_critic"):
-        assert all(torch.equal(wa[part][k], wb[part][k]) for k in wa[part]), part
-
-
 @pytest.mark.parametrize("how", ["killed", "preempted"])
 def test_killed_or_preempted_run_resumes_to_the_same_result(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, sam_off_run: Path, how: str
@@ -161,7 +154,7 @@ def test_killed_or_preempted_run_resumes_to_the_same_result(
         record = json.loads((cut / "preempted.json").read_text())
         assert saved == record["step"] == 40 and record["mid_episode"] and record["signal"] == "SIGTERM"
     train(config(cut, resume=True, **settings))
-    assert_same_run(cut, whole)
+    assert_same_run(cut, whole, TWISTER_PARTS)
     with pytest.raises(ValueError, match="differs from the checkpoint"):
         train(config(cut, resume=True, **{**settings, "model_lr": 1e-3}))
 
@@ -188,7 +181,7 @@ def test_preempted_during_the_last_evaluation_resumes_to_the_same_result(
     assert not (cut / "eval.csv").exists() or rows(cut / "eval.csv") == []
     assert not json.loads((cut / "preempted.json").read_text())["mid_episode"]
     train(config(cut, resume=True, **RESUMABLE))
-    assert_same_run(cut, sam_off_run)
+    assert_same_run(cut, sam_off_run, TWISTER_PARTS)
 
 
 def test_cli_describes_the_published_agent_and_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

@@ -19,6 +19,21 @@ def rows(path: Path) -> list[dict[str, str]]:
         return [{k: v for k, v in row.items() if k not in CLOCK} for row in csv.DictReader(f)]
 
 
+def assert_same_run(cut: Path, whole: Path, parts: tuple[str, ...]) -> None:
+    """The run in ``cut`` ended as the one in ``whole``: its logs row for row, and the final weights
+    of each of the agent's ``parts`` (its checkpoint's ``agent`` entries) equal bit for bit."""
+    import torch
+
+    from flatwm.train import checkpoint
+
+    for name in ("eval.csv", "train.csv", "value_error.csv"):
+        assert rows(cut / name) == rows(whole / name), name
+    wa = checkpoint.load(whole / checkpoint.CHECKPOINT)["agent"]
+    wb = checkpoint.load(cut / checkpoint.CHECKPOINT)["agent"]
+    for part in parts:
+        assert all(torch.equal(wa[part][k], wb[part][k]) for k in wa[part]), part
+
+
 def run_config(cls: type, base: dict[str, Any], run_dir: Path | str, **overrides: object) -> Any:
     """The run config ``cls`` of ``base`` writing to ``run_dir``, with ``overrides``."""
     from flatwm.config import build
