@@ -14,7 +14,7 @@ import json
 import math
 import signal
 import typing
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from typing import Any, ClassVar, TypeVar
 
 from omegaconf import OmegaConf
@@ -127,18 +127,20 @@ def from_dict(cls: type[T], data: Mapping[str, Any]) -> T:
     return build(cls, flat)
 
 
-def help_lines(cls: type, prefix: str = "", defaults: Any = None) -> list[str]:
-    """``key (type, default): help`` for every field, nested sections flattened with dots. The defaults
-    shown are the declared ones (before ``__post_init__`` resolves -1 and the like); a section's come
-    from its parent's field (``TDMPC2Config.sam`` declares ``rho=-1``, not SAMConfig's 0)."""
+def help_lines(cls: type, prefix: str = "", defaults: Any = None, skip: Collection[str] = ()) -> list[str]:
+    """``key (type, default): help`` for every field but ``skip``'s, nested sections flattened with dots.
+    The defaults shown are the declared ones (before ``__post_init__`` resolves -1 and the like); a
+    section's come from its parent's field (``TDMPC2Config.sam`` declares ``rho=-1``, not SAMConfig's 0)."""
     lines = []
     for f, (name, kind) in zip(dataclasses.fields(cls), _sections(cls)):
+        if prefix + name in skip:
+            continue
         if defaults is not None:
             default = getattr(defaults, name)
         else:
             default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
         if dataclasses.is_dataclass(kind):
-            lines += help_lines(kind, prefix + name + ".", default)
+            lines += help_lines(kind, prefix + name + ".", default, skip)
             continue
         kind_name = getattr(kind, "__name__", str(kind))
         lines.append(f"  {prefix + name} ({kind_name}, default {default!r}): {f.metadata.get('help', '')}")

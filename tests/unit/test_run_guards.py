@@ -122,6 +122,23 @@ def test_help_shows_the_declared_defaults() -> None:
     assert any(line.startswith("  sam.target (str, default 'dynamics')") for line in help_lines(TwisterConfig))
 
 
+def test_every_run_command_s_help_lists_the_keys_it_takes(capsys: pytest.CaptureFixture) -> None:
+    from flatwm.cli.runs import BENCH_KEYS, COMMANDS, EVAL_KEYS, RENDER_KEYS
+    from flatwm.train.offline import ONLINE_ONLY
+
+    listed = {}
+    for command in COMMANDS:
+        assert cli.main([command, "--help"]) == 0
+        out = capsys.readouterr().out
+        listed[command] = {line.split()[0].rstrip(",") for line in out.splitlines() if line.startswith("  ")}
+    assert {"agent", "task", "sam.rho", "steps"} <= listed["train"]
+    assert {"updates", "data_dir", "sam.rho"} <= listed["offline"]
+    assert not listed["offline"] & set(ONLINE_ONLY)  # keys an offline run refuses are not offered
+    assert {"checkpoint", "video", *EVAL_KEYS} <= listed["eval"]
+    assert listed["render"] == set(RENDER_KEYS)
+    assert listed["bench"] == set().union(*BENCH_KEYS.values())
+
+
 @pytest.mark.parametrize("damage", ["empty", "truncated", "garbage", "not_a_checkpoint"])
 def test_an_unreadable_checkpoint_is_one_error_naming_the_file(tmp_path: Path, damage: str) -> None:
     path = tmp_path / "checkpoint.pt"

@@ -12,10 +12,10 @@ import os
 import sys
 from collections.abc import Sequence
 
-from flatwm.cli.common import _agent_help, _config, _version_text
-from flatwm.cli.runs import COMMANDS
+from flatwm.cli.common import _config, _version_text
+from flatwm.cli.runs import COMMANDS, keys_help
 from flatwm.cli.studies import cmd_diagnose, cmd_report, cmd_sweep
-from flatwm.config import ConfigError, help_lines
+from flatwm.config import ConfigError
 
 __all__ = ["_config", "build_parser", "main"]
 
@@ -155,14 +155,7 @@ def _dispatch(argv: Sequence[str] | None) -> int:
             return 2
     if args.help:
         print(COMMANDS[args.command][1])
-        if args.command in ("train", "describe"):
-            print(_agent_help(args.overrides))
-        elif args.command in ("collect", "offline"):
-            from flatwm.train.collect import CollectConfig
-            from flatwm.train.offline import OfflineConfig
-
-            cls = CollectConfig if args.command == "collect" else OfflineConfig
-            print("keys (key=value):\n" + "\n".join(help_lines(cls)))
+        print(keys_help(args.command, args.overrides))
         return 0
     try:
         return COMMANDS[args.command][0](args.overrides)

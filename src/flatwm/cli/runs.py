@@ -67,11 +67,10 @@ def cmd_eval(overrides: Sequence[str]) -> int:
         step = None
     else:
         saved = dict(state["config"])
-        allowed = {"eval_episodes", "seed", "device", "threads"}
-        bad = set(values) - allowed
+        bad = set(values) - set(EVAL_KEYS)
         if bad:
             raise ConfigError(
-                f"flatwm eval accepts {sorted(allowed | {'video'})} besides checkpoint=, got {sorted(bad)}"
+                f"flatwm eval accepts {sorted({*EVAL_KEYS, 'video'})} besides checkpoint=, got {sorted(bad)}"
             )
         saved.update(values)
         cfg = from_dict(agent_module(saved["agent"]).Config, saved)
@@ -126,32 +125,88 @@ BENCH_KEYS = {
 
 BENCH_MINIMA = {"repeats": 1, "warmup": 0, "threads": 1, "batch_size": 1, "model_size": 1}
 
+# what flatwm eval may change of a run's saved config (the checkpoint's own values are the defaults)
+EVAL_KEYS = {
+    "eval_episodes": "episodes to evaluate",
+    "seed": "seed of the evaluation's environment and planner",
+    "device": "cpu, cuda, cuda:N",
+    "threads": "torch threads",
+}
+
+# flatwm render's keys: (default, help); None: required
+RENDER_KEYS: dict[str, tuple[object, str]] = {
+    "task": (None, "the task to draw, e.g. humanoidbench/h1hand-walk"),
+    "out": ("frame.png", "the image written"),
+    "seed": (0, "seed of the environment and of the random actions"),
+    "steps": (0, "random actions taken before the frame is drawn"),
+    "width": (640, "image width in pixels"),
+    "height": (480, "image height in pixels"),
+}
+
+
+def keys_help(command: str, overrides: Sequence[str]) -> str:
+    """What ``flatwm COMMAND --help`` lists: each key the command takes, with its default."""
+    from flatwm.cli.common import _agent_help
+    from flatwm.config import help_lines
+
+    if command in ("train", "describe"):
+        return _agent_help(overrides)
+    if command in ("collect", "offline"):
+        from flatwm.train.collect import CollectConfig
+        from flatwm.train.offline import ONLINE_ONLY, OfflineConfig
+
+        lines = help_lines(CollectConfig) if command == "collect" else help_lines(OfflineConfig, skip=ONLINE_ONLY)
+        return "keys (key=value):\n" + "\n".join(lines)
+    if command == "eval":
+        return "keys (key=value):\n" + "\n".join(
+            [
+                "  checkpoint (required): a run's checkpoint.pt or its directory, or an official TD-MPC2 .pt",
+                "  video (default: none): write the first episode to this .mp4",
+                *(f"  {k} (default: the checkpoint's): {text}" for k, text in EVAL_KEYS.items()),
+                "  task, model_size, ...: an official TD-MPC2 .pt only, which records no config (the model keys"
+                " default to what its tensors fix)",
+            ]
+        )
+    if command == "render":
+        return "keys (key=value):\n" + "\n".join(
+            f"  {k} ({'required' if d is None else f'default {d!r}'}): {text}" for k, (d, text) in RENDER_KEYS.items()
+        )
+    from flatwm import bench
+
+    lines = []
+    for what in BENCH_KEYS:
+        params = inspect.signature(getattr(bench, f"bench_{what}")).parameters
+        lines.append(f"flatwm bench {what} keys (key=value), and out=PATH (the JSON written; default: printed):")
+        lines += [f"  {k} (default {params[k].default!r})" for k in params if k in BENCH_KEYS[what]]
+    return "\n".join(lines)
+
 
 def cmd_render(overrides: Sequence[str]) -> int:
     import numpy as np
 
     from flatwm.envs import make
 
-    values = parse_overrides(overrides)
-    allowed = {"task", "out", "seed", "steps", "width", "height"}
-    bad = set(values) - allowed
-    if bad or "task" not in values:
-        raise ConfigError(f"flatwm render takes task=... and {sorted(allowed - {'task'})}, got {sorted(values)}")
-    env = make(str(values["task"]), int(values.get("seed", 0)))
+    given = parse_overrides(overrides)
+    bad = sorted(set(given) - set(RENDER_KEYS))
+    if bad or "task" not in given:
+        said = f"got {bad}" if bad else "task= is missing"
+        raise ConfigError(f"flatwm render takes task=... and {sorted(set(RENDER_KEYS) - {'task'})}: {said}")
+    values = {**{k: default for k, (default, _) in RENDER_KEYS.items() if default is not None}, **given}
+    env = make(str(values["task"]), int(values["seed"]))
     if not hasattr(env, "render"):
         env.close()
         raise ConfigError(f"{env.name} has no renderer; flatwm render draws the dmc/, atari/ and humanoidbench/ tasks")
     try:
         env.reset()
-        rng = np.random.default_rng(int(values.get("seed", 0)))
-        for _ in range(int(values.get("steps", 0))):  # random actions first, to show a moving robot
+        rng = np.random.default_rng(int(values["seed"]))
+        for _ in range(int(values["steps"])):  # random actions first, to show a moving robot
             env.step(rng.uniform(-1, 1, env.action_dim))
-        frame = env.render(int(values.get("width", 640)), int(values.get("height", 480)))
+        frame = env.render(int(values["width"]), int(values["height"]))
     finally:
         env.close()
     import matplotlib.pyplot as plt
 
-    out = Path(str(values.get("out", "frame.png")))
+    out = Path(str(values["out"]))
     out.parent.mkdir(parents=True, exist_ok=True)
     plt.imsave(out, frame)
     print(f"wrote {out} ({frame.shape[1]}x{frame.shape[0]})")

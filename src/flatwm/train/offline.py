@@ -70,7 +70,7 @@ ONLINE_ONLY = (
 
 @dataclass
 class OfflineConfig(TDMPC2Config):
-    data_dir: str = option("", "folder of datasets: <data_dir>/<suite>-<task>/<dataset>.pt (flatwm offline collect)")
+    data_dir: str = option("", "folder of datasets: <data_dir>/<suite>-<task>/<dataset>.pt (flatwm collect)")
     dataset: str = option("random", "the dataset's name in data_dir, or the path of a dataset file (.pt)")
     heldout_episodes: int = option(2, "the dataset's last this many episodes are held out (never trained on)")
     updates: int = option(2000, "updates to make")
