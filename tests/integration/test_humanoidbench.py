@@ -22,6 +22,19 @@ from flatwm.envs.humanoidbench import tasks  # noqa: E402
 DIMS = {"h1hand": (151, 61), "h1": (51, 19)}  # (qpos + qvel, actuators): HumanoidBench's
 
 
+def documented_dims() -> dict[str, dict[str, tuple[int, int]]]:
+    """task -> robot -> (obs, action) as docs/humanoidbench.md's Dimensions table states them."""
+    text = (Path(__file__).resolve().parents[2] / "docs" / "humanoidbench.md").read_text()
+    table = text.split("## Dimensions", 1)[1].split("\n\n", 2)[1]
+    dims: dict[str, dict[str, tuple[int, int]]] = {}
+    for line in table.splitlines()[2:]:
+        names, obs, action = [c.strip() for c in line.strip("|").split("|")][:3]
+        (obs_hand, obs_h1), (act_hand, act_h1) = (tuple(map(int, c.split(" / "))) for c in (obs, action))
+        for name in names.split(", "):
+            dims[name] = {"h1hand": (obs_hand, act_hand), "h1": (obs_h1, act_h1)}
+    return dims
+
+
 @pytest.mark.parametrize("name", task_names("humanoidbench"))
 def test_every_task_builds_resets_and_steps(name: str) -> None:
     env = make(name, 0)
@@ -30,6 +43,7 @@ def test_every_task_builds_resets_and_steps(name: str) -> None:
     # the robot's qpos and qvel, then those of the task's free props (board, sphere, chair)
     props = {"balance_simple": 13, "balance_hard": 26, "sit_hard": 13}.get(name.split("-", 1)[1], 0)
     assert (env.obs_dim, env.action_dim) == (DIMS[robot][0] + props, DIMS[robot][1]) and obs.shape == (env.obs_dim,)
+    assert documented_dims()[name.split("-", 1)[1]][robot] == (env.obs_dim, env.action_dim)  # the docs' table
     rng = np.random.default_rng(0)
     for _ in range(30):
         obs, reward, done, info = env.step(torch.from_numpy(rng.uniform(-1, 1, env.action_dim)))

@@ -174,3 +174,41 @@ def test_the_online_studys_cost_table_sums_the_runs_own_wall_times(tmp_path: Pat
     out = _output(study / "cost.py", tmp_path / "runs")
     assert "| dmc/walker-walk | radius 0 | 0 | - | - | - | 0.0 |" in out
     assert "Finished runs: 2, 3.5 core-hours; unfinished: 1, " in out
+
+
+def test_the_humanoidbench_rollout_table_quotes_the_official_golden_values() -> None:
+    """Each row's official side is the committed golden rollout's, and flatwm's side is within the
+    golden test's tolerance of it: a row overwritten by another table, or left stale by a
+    re-measurement, fails here."""
+    import json
+
+    sys.path.insert(0, str(ROOT / "tests" / "integration"))
+    try:
+        from test_humanoidbench_golden import CONTACT_DISCOUNTED, RETURN_TOL, STEP_TOL
+    finally:
+        sys.path.pop(0)
+    golden = {
+        r: json.loads((ROOT / f"tests/data/humanoidbench/golden_{r}.json").read_text())["tasks"]
+        for r in ("h1", "h1hand")
+    }
+    text = (ROOT / "docs" / "humanoidbench.md").read_text()
+    table = text.split("| task | h1 held | h1 fixed | h1hand held | h1hand fixed |", 1)[1].split("\n\n", 1)[0]
+    cell = re.compile(r"([\d.]+) / ([\d.]+), (\d+|-) / (\d+|-)")
+    rows = {}
+    for line in table.strip().splitlines()[1:]:
+        name, *cells = [c.strip() for c in line.strip("|").split("|")]
+        rows[name] = cells
+    assert set(rows) == set(golden["h1"]), sorted(set(rows) ^ set(golden["h1"]))
+    for name, cells in rows.items():
+        assert len(cells) == 4, (name, cells)
+        for (robot, kind), c in zip([(r, k) for r in ("h1", "h1hand") for k in ("held", "fixed")], cells):
+            m = cell.fullmatch(c)
+            assert m, (name, robot, kind, c)
+            ours, official, our_end, official_end = m.groups()
+            want = golden[robot][name][kind]
+            assert float(official) == round(want["return"], 2), (name, robot, kind, c, want)
+            assert official_end == ("-" if want["terminated_at"] is None else str(want["terminated_at"])), (name, c)
+            assert abs(float(ours) - float(official)) <= CONTACT_DISCOUNTED.get(name, RETURN_TOL) * float(official)
+            assert (our_end == "-") == (official_end == "-"), (name, robot, kind, c)
+            if our_end != "-":
+                assert abs(int(our_end) - int(official_end)) <= STEP_TOL, (name, robot, kind, c)
