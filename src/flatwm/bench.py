@@ -35,6 +35,7 @@ from flatwm.buffers import EpisodeBuffer
 from flatwm.config import build
 from flatwm.nn import cpu_kernels
 from flatwm.train.allocator import keep_freed_memory
+from flatwm.train.run import resolve_device
 
 SHAPES = {"dmc/dog-run": (223, 38), "dmc/cartpole-swingup": (5, 1)}
 EPISODE = 500
@@ -73,7 +74,7 @@ def _prepare(threads: int, device: str) -> torch.device:
     """Threads, and on CPU the allocator setting training uses; the device to time on."""
     if threads > 0:
         torch.set_num_threads(threads)
-    dev = torch.device(device)
+    dev = resolve_device(device)  # a bad name: one ValueError naming what is accepted
     if dev.type == "cpu":
         keep_freed_memory()
     return dev

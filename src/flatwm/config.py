@@ -50,7 +50,10 @@ def parse_overrides(args: Iterable[str]) -> dict[str, Any]:
         if not sep or not key:
             raise ConfigError(f"expected key=value, got {arg!r}")
         key = KEY_SPELLINGS.get(key.strip(), key.strip())
-        out[key] = OmegaConf.from_dotlist([f"v={value}"])["v"] if value != "" else ""
+        try:
+            out[key] = OmegaConf.from_dotlist([f"v={value}"])["v"] if value != "" else ""
+        except OmegaConfBaseException as err:  # e.g. ${...}, which names nothing here
+            raise ConfigError(f"cannot read {arg!r}: {str(err).splitlines()[0]}") from None
     return out
 
 
@@ -93,9 +96,26 @@ def build(cls: type[T], overrides: Mapping[str, Any], base: Mapping[str, Any] | 
                 schema = OmegaConf.merge(schema, OmegaConf.from_dotlist([f"{k}={_yaml(v)}" for k, v in layer.items()]))
         return OmegaConf.to_object(schema)  # type: ignore[return-value]
     except (ValidationError, ConfigKeyError) as err:
-        raise ConfigError(f"bad value for {err.full_key!r}: {err.msg}") from None
-    except OmegaConfBaseException as err:
-        raise ConfigError(str(err)) from None
+        given = {**(base or {}), **overrides}.get(str(err.full_key), "?")
+        expected = _type_name(key_type(cls, str(err.full_key)))
+        raise ConfigError(f"bad value for {err.full_key!r}: {given!r} is not {expected}") from None
+    except OmegaConfBaseException as err:  # e.g. an interpolation ${...} that resolves to nothing
+        raise ConfigError(str(err).splitlines()[0]) from None
+
+
+def key_type(cls: type, key: str) -> Any:
+    """The declared type of the dotted ``key`` of ``cls`` (None where it has none)."""
+    head, _, rest = key.partition(".")
+    kind = dict(_sections(cls)).get(head)
+    return key_type(kind, rest) if rest and dataclasses.is_dataclass(kind) else kind
+
+
+def _type_name(kind: Any) -> str:
+    if typing.get_origin(kind) in (list, tuple):
+        (item, *_) = typing.get_args(kind) or (Any,)
+        return f"a list of {getattr(item, '__name__', item)} (e.g. [1, 2])"
+    names = {int: "an int", float: "a number", bool: "true or false", str: "a string"}
+    return names.get(kind, f"a {getattr(kind, '__name__', kind)}")
 
 
 def _yaml(value: Any) -> str:

@@ -214,6 +214,49 @@ def test_bench_refuses_ill_typed_values(arg: str, message: str, capsys: pytest.C
     assert message in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["describe", "steps=abc"], "bad value for 'steps': 'abc' is not an int"),
+        (["describe", "seed=1.5"], "bad value for 'seed': 1.5 is not an int"),
+        (["describe", "save_buffer=maybe"], "bad value for 'save_buffer': 'maybe' is not true or false"),
+        (["describe", "keep_checkpoints=abc"], "'keep_checkpoints': 'abc' is not a list of int"),
+        (["describe", "exp_name=${nope}"], "cannot read 'exp_name=${nope}': Interpolation key 'nope' not found"),
+        (["bench", "tdmpc2", "device=gpu"], "device must be auto, cpu, cuda or cuda:N, got 'gpu'"),
+        (["bench", "tdmpc2", "rho=-1"], "rho must be >= 0, got -1"),
+        (["render", "task=dmc/cartpole-swingup", "width=abc"], "width must be an integer >= 1, got 'abc'"),
+        (["render", "task=dmc/cartpole-swingup", "steps=-1"], "steps must be an integer >= 0, got -1"),
+        (["render", "task=dmc/cartpole-swingup", "bogus=1"], "got ['bogus']"),
+        (
+            ["diagnose", "/nonexistent", "--splits", "bogus"],
+            "splits must be some of ['train', 'common'], got ['bogus']",
+        ),
+        (["diagnose", "/nonexistent", "--k", "0"], "k must be an integer >= 1, got 0"),
+        (["diagnose", "/nonexistent", "--spread-batches", "0"], "spread_batches must be an integer >= 1, got 0"),
+        (["diagnose", "/nonexistent", "--open-loop", "-1"], "open_loop (0: none) must be an integer >= 0, got -1"),
+    ],
+)
+def test_bad_values_are_one_line_naming_the_value_and_what_is_accepted(
+    argv: list[str], message: str, capsys: pytest.CaptureFixture
+) -> None:
+    assert cli.main(argv) == 2
+    captured = capsys.readouterr()
+    assert captured.err.count("\n") == 1 and message in captured.err, captured.err
+    assert not captured.out  # diagnose: refused before its table's header
+
+
+def test_an_unreadable_init_file_or_a_file_as_run_dir_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    (tmp_path / "empty.pt").write_bytes(b"")
+    assert cli.main(["describe", "task=dmc/cartpole-swingup", f"init={tmp_path / 'empty.pt'}"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"cannot read checkpoint {tmp_path / 'empty.pt'}" in err
+    assert cli.main(["train", "task=dmc/cartpole-swingup", f"run_dir={tmp_path / 'empty.pt'}"]) == 2
+    assert "is a file; expected a directory" in capsys.readouterr().err
+    assert (tmp_path / "empty.pt").read_bytes() == b""  # kept as it was
+
+
 # an I/O error (EIO) cannot be made on this machine's disks, so it is injected where the bytes go
 def test_an_io_error_in_a_checkpoint_write_is_one_line_and_keeps_the_previous_one(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch

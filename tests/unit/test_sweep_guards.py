@@ -6,6 +6,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import re
 import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -134,6 +135,50 @@ def test_a_dry_run_refuses_unknown_suites_and_tasks_naming_the_valid_ones(
     assert main(["sweep", str(spec), "--dry-run", "--out", str(tmp_path / "out")]) == 2
     assert "unknown suite 'dcm'" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"tasks": [5]}, "tasks are names such as dmc/walker-walk, got 5"),
+        ({"variants": [{"name": "a", "overrides": [1, 2]}]}, r"each variant is \{name: ..., overrides"),
+        ({"overrides": ["steps", 10]}, "'overrides' must be a mapping of key: value"),
+        ({"grid": ["model_size", 1]}, "'grid' must be a mapping of key: value"),
+        ({"seeds": ["abc"]}, "bad value for 'seed': 'abc' is not an int"),
+        ({"overrides": {"exp_name": "${nope}"}}, "Interpolation key 'nope' not found"),
+    ],
+)
+def test_a_misshapen_spec_is_one_line_naming_what_is_expected(
+    tmp_path: Path, capsys: pytest.CaptureFixture, change: dict, message: str
+) -> None:
+    spec = write_spec(tmp_path / "bad.json", {**SPEC, **change})
+    assert main(["sweep", str(spec), "--dry-run", "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and re.search(message, err), err
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    ("flag", "message"),
+    [
+        (["--workers", "-1"], "--workers -1: expected"),
+        (["--retries", "-1"], "--retries -1: expected"),
+        (["--threads", "-2"], "--threads -2: expected"),
+        (["--gpus", "-1"], "--gpus -1.0: expected"),
+        (["--grace", "-1"], "--grace -1.0: expected"),
+    ],
+)
+def test_bad_sweep_flags_are_refused_before_any_run_even_in_a_dry_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture, flag: list[str], message: str
+) -> None:
+    spec = write_spec(tmp_path / "ok.json", SPEC)
+    for dry in ([], ["--dry-run"]):
+        assert main(["sweep", str(spec), "--out", str(tmp_path / "out"), *flag, *dry]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and message in err, err
+    assert not (tmp_path / "out").exists()
+    assert main(["sweep", str(tmp_path), "--dry-run"]) == 2  # a folder where the spec should be
+    assert "is a directory; expected a sweep spec file" in capsys.readouterr().err
 
 
 ONLINE_CPU = Path(__file__).resolve().parents[2] / "docs" / "results" / "online-cpu"

@@ -18,16 +18,15 @@ def _version_text() -> str:
     return f"flatwm {flatwm.__version__} (torch {torch.__version__}, python {platform.python_version()})"
 
 
-def _config(overrides: Sequence[str]):  # noqa: ANN202 - an agent's config dataclass
+def _config(overrides: Sequence[str], command: str = "train"):  # noqa: ANN202 - an agent's config dataclass
     from flatwm.agents import agent_module
+    from flatwm.train import checkpoint
 
     values = parse_overrides(overrides)
     agent = str(values.get("agent", "tdmpc2"))
     init = str(values.get("init", ""))
     if init and agent == "tdmpc2" and Path(init).is_file():
-        import torch
-
-        values = with_official_keys(values, torch.load(init, map_location="cpu", weights_only=False), "train")
+        values = with_official_keys(values, checkpoint.read(Path(init)), command)
     return build(agent_module(agent).Config, values)
 
 

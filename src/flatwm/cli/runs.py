@@ -95,7 +95,7 @@ def cmd_describe(overrides: Sequence[str]) -> int:
     from flatwm.agents import agent_module
     from flatwm.envs import make
 
-    cfg = _config(overrides)
+    cfg = _config(overrides, "describe")
     env = make(cfg.task, cfg.seed, cfg.env_import)
     try:
         described = agent_module(cfg.agent).describe(cfg, env)
@@ -123,7 +123,7 @@ BENCH_KEYS = {
     "twister": {"task", "presets", "repeats", "warmup", "threads", "device", "rho"},
 }
 
-BENCH_MINIMA = {"repeats": 1, "warmup": 0, "threads": 1, "batch_size": 1, "model_size": 1}
+BENCH_MINIMA = {"repeats": 1, "warmup": 0, "threads": 1, "batch_size": 1, "model_size": 1, "rho": 0}
 
 # what flatwm eval may change of a run's saved config (the checkpoint's own values are the defaults)
 EVAL_KEYS = {
@@ -192,6 +192,10 @@ def cmd_render(overrides: Sequence[str]) -> int:
         said = f"got {bad}" if bad else "task= is missing"
         raise ConfigError(f"flatwm render takes task=... and {sorted(set(RENDER_KEYS) - {'task'})}: {said}")
     values = {**{k: default for k, (default, _) in RENDER_KEYS.items() if default is not None}, **given}
+    for key in ("seed", "steps", "width", "height"):  # checked before the scene is built
+        low = 1 if key in ("width", "height") else 0
+        if isinstance(values[key], bool) or not isinstance(values[key], int) or values[key] < low:
+            raise ConfigError(f"{key} must be an integer >= {low}, got {values[key]!r}")
     env = make(str(values["task"]), int(values["seed"]))
     if not hasattr(env, "render"):
         env.close()
@@ -251,6 +255,8 @@ def cmd_collect(overrides: Sequence[str]) -> int:
     from flatwm.train.preempt import PREEMPTED_EXIT, Preempted
 
     cfg = build(CollectConfig, parse_overrides(overrides))
+    if cfg.source and not Path(cfg.source).exists():  # before the progress bar draws
+        raise ConfigError(f"source={cfg.source}: no such TD-MPC2 checkpoint or run directory")
     path = cfg.path()  # collect() refuses an existing dataset before any episode is played
     env = make(cfg.task, cfg.seed, cfg.env_import)  # refuse an unknown task before anything runs
     total = cfg.episodes * env.max_episode_steps

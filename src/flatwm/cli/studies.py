@@ -15,6 +15,17 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from flatwm.experiments.local import STOP_GRACE, default_workers, progress_table, run_local, state_of, summary
     from flatwm.experiments.spec import check_tasks
 
+    for flag, value, low, accepted in (
+        ("--workers", args.workers, 0, "runs at once >= 1, or 0 for cores / threads"),
+        ("--threads", args.threads, -1, "threads per run >= 1, 0 for torch's default, or -1 to follow free cores"),
+        ("--retries", args.retries, 0, "further attempts >= 0"),
+        ("--gpus", args.gpus, 0, "GPUs per run >= 0"),
+    ):
+        if not (value >= low and math.isfinite(value)):
+            raise ConfigError(f"{flag} {value}: expected {accepted}")
+    grace = STOP_GRACE if args.grace is None else args.grace
+    if not (grace >= 0 and math.isfinite(grace)):
+        raise ConfigError(f"--grace {args.grace}: expected seconds >= 0")
     spec = load_spec(Path(args.spec))
     runs = expand(spec, Path(args.out))
     for note in check_tasks(runs):
@@ -27,9 +38,6 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                 why = f"starts from the matching run under {r.continues}"
             print(f"  {r.id}  {state:10s}  {r.label()}{'  (' + why + ')' if why else ''}")
         return 0
-    grace = STOP_GRACE if args.grace is None else args.grace
-    if not (grace >= 0 and math.isfinite(grace)):
-        raise ConfigError(f"--grace {args.grace}: expected seconds >= 0")
     workers = args.workers or default_workers(args.threads)
     print(f"sweep {spec['name']!r}: {len(runs)} runs, {workers} workers x {args.threads} threads, engine {args.engine}")
 
@@ -56,7 +64,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_diagnose(args: argparse.Namespace) -> int:
-    from flatwm.diagnostics.run import SPLITS, diagnose_run, find_runs, invalid_radii, output_name
+    from flatwm.diagnostics.run import SPLITS, check_settings, diagnose_run, find_runs, invalid_radii, output_name
 
     if Path(args.checkpoint).name != args.checkpoint or not args.checkpoint.endswith(".pt"):
         raise ConfigError(
@@ -67,8 +75,19 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
         raise ConfigError(
             f"--rho {bad[0]!r}: expected a finite radius >= 0 (R1 is measured at radius 0 and at each --rho)"
         )
-    runs = find_runs(Path(args.path), args.checkpoint)
     splits = tuple(s for s in args.splits.split(",") if s)
+    check_settings(  # once, before any run is read
+        splits=splits,
+        radii=args.rho,
+        k=args.k,
+        max_iter=args.max_iter,
+        common_episodes=args.common_episodes,
+        theorem_episodes=args.theorem_episodes,
+        spread_batches=args.spread_batches,
+        open_loop=args.open_loop,
+        open_loop_windows=args.open_loop_windows,
+    )
+    runs = find_runs(Path(args.path), args.checkpoint)
     common = None
     if "common" in splits:
         common = Path(args.path) / "common" if args.common == "auto" else Path(args.common)

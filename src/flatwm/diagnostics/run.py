@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -210,6 +211,40 @@ def computed_with() -> dict[str, Any]:
     }
 
 
+def check_settings(
+    *,
+    splits: Sequence[str],
+    radii: Sequence[float],
+    k: int,
+    max_iter: int,
+    common_episodes: int,
+    theorem_episodes: int,
+    spread_batches: int,
+    open_loop: int,
+    open_loop_windows: int,
+) -> None:
+    """Refuse, naming the first bad one, settings that would fail every run alike: ``flatwm
+    diagnose`` checks them once, before it reads a run."""
+    bad_radii = invalid_radii(radii)
+    if bad_radii:
+        raise ValueError(f"R1 radii must be finite and >= 0, got {bad_radii}")
+    bad = [s for s in splits if s not in SPLITS]
+    if bad or not splits:
+        raise ValueError(f"splits must be some of {list(SPLITS)}, got {list(splits)}")
+    least = {
+        "k": (k, 1),
+        "max_iter": (max_iter, max(k, 1) if isinstance(k, int) else 1),
+        "common_episodes": (common_episodes, 1),
+        "theorem_episodes": (theorem_episodes, 0),
+        "spread_batches": (spread_batches, 1),
+        "open_loop (0: none)": (open_loop, 0),
+        "open_loop_windows": (open_loop_windows, 1),
+    }
+    for name, (value, low) in least.items():
+        if not (isinstance(value, int) and not isinstance(value, bool) and value >= low):
+            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+
+
 def diagnose_run(
     run_dir: Path,
     splits: tuple[str, ...] = ("train",),
@@ -231,20 +266,17 @@ def diagnose_run(
     is the folder of the common datasets (one file per task, collected there with
     ``common_episodes`` and ``common_seed`` when missing); ``open_loop`` the longest open-loop
     horizon K measured on ``open_loop_windows`` windows (0: none)."""
-    bad_radii = invalid_radii(radii)
-    if bad_radii:
-        raise ValueError(f"R1 radii must be finite and >= 0, got {bad_radii}")
-    bad = [s for s in splits if s not in SPLITS]
-    if bad or not splits:
-        raise ValueError(f"splits must be some of {list(SPLITS)}, got {list(splits)}")
-    if not (isinstance(spread_batches, int) and spread_batches >= 1):
-        raise ValueError(f"spread_batches must be an integer >= 1, got {spread_batches!r}")
-    if not (
-        isinstance(open_loop, int) and open_loop >= 0 and isinstance(open_loop_windows, int) and open_loop_windows >= 1
-    ):
-        raise ValueError(
-            f"open_loop must be an integer >= 0 (0: none) and open_loop_windows >= 1, got {open_loop!r}, {open_loop_windows!r}"
-        )
+    check_settings(
+        splits=splits,
+        radii=radii,
+        k=k,
+        max_iter=max_iter,
+        common_episodes=common_episodes,
+        theorem_episodes=theorem_episodes,
+        spread_batches=spread_batches,
+        open_loop=open_loop,
+        open_loop_windows=open_loop_windows,
+    )
     if "common" in splits and common is None:
         raise ValueError("the common split needs the folder of the common datasets (--common DIR)")
     path = run_dir / checkpoint_name

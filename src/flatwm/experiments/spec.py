@@ -36,6 +36,7 @@ from typing import Any
 
 import yaml
 from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 from flatwm.agents import agent_module
 from flatwm.config import ConfigError, build, to_dict
@@ -117,6 +118,8 @@ def _as_list(spec: Mapping[str, Any], key: str) -> list[Any]:
 def load_spec(path: Path) -> dict[str, Any]:
     if not path.exists():
         raise FileNotFoundError(f"no sweep spec at {path}")
+    if path.is_dir():
+        raise ConfigError(f"{path} is a directory; expected a sweep spec file (YAML), e.g. experiments/cpu-mini.yaml")
     try:
         spec = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
     except yaml.YAMLError as err:
@@ -124,6 +127,8 @@ def load_spec(path: Path) -> dict[str, Any]:
         where = f"{path}:{mark.line + 1}" if mark else str(path)
         problem = getattr(err, "problem", None) or str(err).splitlines()[0]
         raise ConfigError(f"{where}: the sweep spec is not valid YAML: {problem}") from None
+    except OmegaConfBaseException as err:  # an interpolation ${...} that resolves to nothing
+        raise ConfigError(f"{path}: {str(err).splitlines()[0]}") from None
     if not isinstance(spec, dict):
         raise ConfigError(f"{path} must hold a mapping with keys {sorted(SPEC_KEYS)}")
     spec.setdefault("name", path.stem)
@@ -169,11 +174,19 @@ def expand(spec: Mapping[str, Any], out: Path) -> list[Run]:
     cls = config_class(command, agent)
     variants = spec.get("variants") or [{"name": "default", "overrides": {}}]
     for v in variants:
-        if not isinstance(v, Mapping) or "name" not in v or set(v) - {"name", "overrides"}:
+        if (
+            not isinstance(v, Mapping)
+            or "name" not in v
+            or set(v) - {"name", "overrides"}
+            or not isinstance(v.get("overrides") or {}, Mapping)
+        ):
             raise ConfigError(f"each variant is {{name: ..., overrides: {{...}}}}, got {v!r}")
     names = [_dir_name("variant name", str(v["name"])) for v in variants]
     if len(set(names)) != len(names):
         raise ConfigError(f"variant names must be unique, got {names}")
+    for key in ("grid", "overrides"):
+        if not isinstance(spec.get(key) or {}, Mapping):
+            raise ConfigError(f"sweep spec '{key}' must be a mapping of key: value, got {spec[key]!r}")
     grid = dict(spec.get("grid") or {})
     for key, values in grid.items():
         if not isinstance(values, list) or not values:
@@ -185,7 +198,11 @@ def expand(spec: Mapping[str, Any], out: Path) -> list[Run]:
             raise ConfigError(f"continues: applies to offline specs (command: offline), not to command: {command}")
         continues = _dir_name("continues", str(continues))
     runs: list[Run] = []
-    for task, seed, variant in itertools.product(_as_list(spec, "tasks"), _as_list(spec, "seeds"), variants):
+    tasks = _as_list(spec, "tasks")
+    for task in tasks:
+        if not isinstance(task, str):
+            raise ConfigError(f"sweep spec tasks are names such as dmc/walker-walk, got {task!r}")
+    for task, seed, variant in itertools.product(tasks, _as_list(spec, "seeds"), variants):
         for point in itertools.product(*grid.values()) if grid else [()]:
             cell = dict(zip(grid, point))
             overrides = {

@@ -105,6 +105,8 @@ RUN_DIRS = ("tensorboard", "videos")
 def plan_start(cfg: Any, run_dir: Path) -> str:
     """How ``train`` starts in ``run_dir``: ``fresh``, ``resume`` (from its checkpoint) or ``restart``
     (a run with the same config died before its first checkpoint: start it again from step 0)."""
+    if run_dir.exists() and not run_dir.is_dir():
+        raise FileExistsError(f"run_dir={run_dir} is a file; expected a directory (a new one, or a run's)")
     has_checkpoint = (run_dir / checkpoint.CHECKPOINT).exists()
     if has_checkpoint:
         if not cfg.resume:
