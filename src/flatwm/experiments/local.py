@@ -187,6 +187,8 @@ def run_local(
     every ``every`` seconds in which no run finished. On SIGINT or SIGTERM each running run is sent
     SIGTERM (it checkpoints at its next safe point, as a preempted run does) and killed if still
     there after ``grace`` seconds; the runs not finished get a ``stopped`` outcome."""
+    if workers < 1 or retries < 0:  # no worker would ever start, or no attempt be made
+        raise ValueError(f"run_local needs workers >= 1 and retries >= 0, got workers={workers}, retries={retries}")
     runs = list(runs)
     todo, outcomes = split_done(runs, report)
     total = len(runs)
