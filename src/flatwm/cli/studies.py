@@ -76,17 +76,18 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
             f"--rho {bad[0]!r}: expected a finite radius >= 0 (R1 is measured at radius 0 and at each --rho)"
         )
     splits = tuple(s for s in args.splits.split(",") if s)
-    check_settings(  # once, before any run is read
-        splits=splits,
-        radii=args.rho,
-        k=args.k,
-        max_iter=args.max_iter,
-        common_episodes=args.common_episodes,
-        theorem_episodes=args.theorem_episodes,
-        spread_batches=args.spread_batches,
-        open_loop=args.open_loop,
-        open_loop_windows=args.open_loop_windows,
-    )
+    settings = {
+        "splits": splits,
+        "radii": tuple(args.rho),
+        "k": args.k,
+        "max_iter": args.max_iter,
+        "common_episodes": args.common_episodes,
+        "theorem_episodes": args.theorem_episodes,
+        "spread_batches": args.spread_batches,
+        "open_loop": args.open_loop,
+        "open_loop_windows": args.open_loop_windows,
+    }
+    check_settings(**settings)  # once, before any run is read
     runs = find_runs(Path(args.path), args.checkpoint)
     common = None
     if "common" in splits:
@@ -98,20 +99,12 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
         try:
             r = diagnose_run(
                 run_dir,
-                splits=splits,
                 common=common,
-                common_episodes=args.common_episodes,
                 common_seed=args.common_seed,
-                k=args.k,
-                radii=tuple(args.rho),
-                max_iter=args.max_iter,
                 slq=args.slq,
-                theorem_episodes=args.theorem_episodes,
                 seed=args.seed,
-                spread_batches=args.spread_batches,
                 checkpoint_name=args.checkpoint,
-                open_loop=args.open_loop,
-                open_loop_windows=args.open_loop_windows,
+                **settings,
             )
         except (ValueError, KeyError, TypeError, OSError, ImportError, RuntimeError) as err:
             # one bad run stops no other
