@@ -72,9 +72,9 @@ def _filled_buffer(obs_dim: int, act_dim: int, cfg: TDMPC2Config, episodes: int 
 
 def _prepare(threads: int, device: str) -> torch.device:
     """Threads, and on CPU the allocator setting training uses; the device to time on."""
+    dev = resolve_device(device)  # first: a bad name is refused before anything is changed
     if threads > 0:
         torch.set_num_threads(threads)
-    dev = resolve_device(device)  # a bad name: one ValueError naming what is accepted
     if dev.type == "cpu":
         keep_freed_memory()
     return dev

@@ -96,9 +96,10 @@ def build(cls: type[T], overrides: Mapping[str, Any], base: Mapping[str, Any] | 
                 schema = OmegaConf.merge(schema, OmegaConf.from_dotlist([f"{k}={_yaml(v)}" for k, v in layer.items()]))
         return OmegaConf.to_object(schema)  # type: ignore[return-value]
     except (ValidationError, ConfigKeyError) as err:
-        given = {**(base or {}), **overrides}.get(str(err.full_key), "?")
-        expected = _type_name(key_type(cls, str(err.full_key)))
-        raise ConfigError(f"bad value for {err.full_key!r}: {given!r} is not {expected}") from None
+        key = str(err.full_key).split("[", 1)[0]  # keep_checkpoints[1]: the list's key
+        given = {**(base or {}), **overrides}.get(key, "?")
+        expected = _type_name(key_type(cls, key))
+        raise ConfigError(f"bad value for {key!r}: {given!r} is not {expected}") from None
     except OmegaConfBaseException as err:  # e.g. an interpolation ${...} that resolves to nothing
         raise ConfigError(str(err).splitlines()[0]) from None
 
@@ -187,12 +188,20 @@ def at_least_or_auto(low: int) -> Rule:
     return (lambda v: v == -1 or v >= low, f">= {low}, or -1 (the default)")
 
 
+def check_value(name: str, value: Any, rule: Rule, integer: bool = False) -> None:
+    """Refuse ``value`` (of ``name``, as the user spells it) where it breaks ``rule``; floats must
+    be finite, and with ``integer`` it must be an int (not a bool)."""
+    accepts, accepted = rule
+    if integer and (isinstance(value, bool) or not isinstance(value, int)):
+        raise ConfigError(f"{name} must be an integer {accepted}, got {value!r}")
+    if (isinstance(value, float) and not math.isfinite(value)) or not accepts(value):
+        raise ConfigError(f"{name} must be {'an integer ' if integer else ''}{accepted}, got {value!r}")
+
+
 def check_ranges(cfg: Any, rules: Mapping[str, Rule]) -> None:
     """Refuse the first key whose value breaks its rule; floats must be finite."""
-    for key, (accepts, accepted) in rules.items():
-        value = getattr(cfg, key)
-        if (isinstance(value, float) and not math.isfinite(value)) or not accepts(value):
-            raise ConfigError(f"{key} must be {accepted}, got {value!r}")
+    for key, rule in rules.items():
+        check_value(key, getattr(cfg, key), rule)
 
 
 def parse_signals(value: str, name: str = "preempt_signal") -> list[signal.Signals]:

@@ -28,8 +28,12 @@ def documented_dims() -> dict[str, dict[str, tuple[int, int]]]:
     table = text.split("## Dimensions", 1)[1].split("\n\n", 2)[1]
     dims: dict[str, dict[str, tuple[int, int]]] = {}
     for line in table.splitlines()[2:]:
-        names, obs, action = [c.strip() for c in line.strip("|").split("|")][:3]
+        names, obs, action, obs_official, act_official, props = [c.strip() for c in line.strip("|").split("|")]
         (obs_hand, obs_h1), (act_hand, act_h1) = (tuple(map(int, c.split(" / "))) for c in (obs, action))
+        assert (int(obs_official), int(act_official)) == (obs_hand, act_hand), line  # official: h1hand's
+        extra = obs_hand - DIMS["h1hand"][0]
+        assert obs_h1 - DIMS["h1"][0] == extra and (props == "none") == (extra == 0), line
+        assert extra == 0 or props.endswith(f"(+{extra})"), line
         for name in names.split(", "):
             dims[name] = {"h1hand": (obs_hand, act_hand), "h1": (obs_h1, act_h1)}
     return dims

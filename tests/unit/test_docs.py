@@ -184,7 +184,7 @@ def test_the_humanoidbench_rollout_table_quotes_the_official_golden_values() -> 
 
     sys.path.insert(0, str(ROOT / "tests" / "integration"))
     try:
-        from test_humanoidbench_golden import CONTACT_DISCOUNTED, RETURN_TOL, STEP_TOL
+        from humanoidbench_tolerances import CONTACT_DISCOUNTED, RETURN_TOL, STEP_TOL
     finally:
         sys.path.pop(0)
     golden = {

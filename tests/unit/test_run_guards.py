@@ -229,11 +229,13 @@ def test_bench_refuses_ill_typed_values(arg: str, message: str, capsys: pytest.C
         (["render", "task=dmc/cartpole-swingup", "bogus=1"], "got ['bogus']"),
         (
             ["diagnose", "/nonexistent", "--splits", "bogus"],
-            "splits must be some of ['train', 'common'], got ['bogus']",
+            "--splits must be some of ['train', 'common'], got ['bogus']",
         ),
-        (["diagnose", "/nonexistent", "--k", "0"], "k must be an integer >= 1, got 0"),
-        (["diagnose", "/nonexistent", "--spread-batches", "0"], "spread_batches must be an integer >= 1, got 0"),
-        (["diagnose", "/nonexistent", "--open-loop", "-1"], "open_loop (0: none) must be an integer >= 0, got -1"),
+        (["diagnose", "/nonexistent", "--k", "0"], "--k must be an integer >= 1, got 0"),
+        (["diagnose", "/nonexistent", "--max-iter", "2"], "--max-iter must be an integer >= 3, got 2"),
+        (["diagnose", "/nonexistent", "--spread-batches", "0"], "--spread-batches must be an integer >= 1, got 0"),
+        (["diagnose", "/nonexistent", "--open-loop", "-1"], "--open-loop must be an integer >= 0 (0: none), got -1"),
+        (["describe", "keep_checkpoints=[5000,abc]"], "'keep_checkpoints': [5000, 'abc'] is not a list of int"),
     ],
 )
 def test_bad_values_are_one_line_naming_the_value_and_what_is_accepted(

@@ -161,11 +161,11 @@ def test_a_misshapen_spec_is_one_line_naming_what_is_expected(
 @pytest.mark.parametrize(
     ("flag", "message"),
     [
-        (["--workers", "-1"], "--workers -1: expected"),
-        (["--retries", "-1"], "--retries -1: expected"),
-        (["--threads", "-2"], "--threads -2: expected"),
-        (["--gpus", "-1"], "--gpus -1.0: expected"),
-        (["--grace", "-1"], "--grace -1.0: expected"),
+        (["--workers", "-1"], "--workers must be an integer >= 1, or 0 (cores / threads), got -1"),
+        (["--retries", "-1"], "--retries must be an integer >= 0, got -1"),
+        (["--threads", "-2"], "--threads must be an integer >= 1, 0 (torch's default) or -1"),
+        (["--gpus", "-1"], "--gpus must be >= 0, got -1.0"),
+        (["--grace", "-1"], "--grace must be >= 0, got -1.0"),
     ],
 )
 def test_bad_sweep_flags_are_refused_before_any_run_even_in_a_dry_run(
@@ -179,6 +179,11 @@ def test_bad_sweep_flags_are_refused_before_any_run_even_in_a_dry_run(
     assert not (tmp_path / "out").exists()
     assert main(["sweep", str(tmp_path), "--dry-run"]) == 2  # a folder where the spec should be
     assert "is a directory; expected a sweep spec file" in capsys.readouterr().err
+    assert main(["sweep", str(spec), "--dry-run", "--engine", "ray", "--threads", "0"]) == 2  # whole CPUs
+    assert "--threads must be an integer >= 1, got 0" in capsys.readouterr().err
+    for bad in ({"workers": 0}, {"workers": -1}, {"workers": 1, "retries": -1}):
+        with pytest.raises(ValueError, match="run_local needs workers >= 1 and retries >= 0"):
+            run_local([], bad["workers"], 1, bad.get("retries", 0))
 
 
 ONLINE_CPU = Path(__file__).resolve().parents[2] / "docs" / "results" / "online-cpu"

@@ -38,7 +38,12 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--engine", choices=["local", "ray"], default="local", help="a local process pool, or Ray")
     sweep.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
     sweep.add_argument("--workers", type=int, default=0, help="local runs at once (default: cores / threads)")
-    sweep.add_argument("--threads", type=int, default=1, help="torch threads (CPUs) per run")
+    sweep.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads (CPUs) per run; 0: torch's default, -1: follow the free cores (local only)",
+    )
     sweep.add_argument("--gpus", type=float, default=0.0, help="GPUs per run (Ray)")
     sweep.add_argument("--retries", type=int, default=0, help="further attempts for a failing run")
     sweep.add_argument(

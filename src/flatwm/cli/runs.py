@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from flatwm.cli.common import _config, with_official_keys
-from flatwm.config import ConfigError, build, parse_overrides
+from flatwm.config import ConfigError, at_least, build, check_value, parse_overrides
 
 
 def cmd_train(overrides: Sequence[str]) -> int:
@@ -162,22 +162,27 @@ def keys_help(command: str, overrides: Sequence[str]) -> str:
             [
                 "  checkpoint (required): a run's checkpoint.pt or its directory, or an official TD-MPC2 .pt",
                 "  video (default: none): write the first episode to this .mp4",
-                *(f"  {k} (default: the checkpoint's): {text}" for k, text in EVAL_KEYS.items()),
-                "  task, model_size, ...: an official TD-MPC2 .pt only, which records no config (the model keys"
-                " default to what its tensors fix)",
+                *(f"  {k} (default: the run's own): {text}" for k, text in EVAL_KEYS.items()),
+                "  task (required), model_size, ... (default: what its tensors fix): an official TD-MPC2 .pt,"
+                " which records no config, takes train's keys",
             ]
         )
     if command == "render":
         return "keys (key=value):\n" + "\n".join(
             f"  {k} ({'required' if d is None else f'default {d!r}'}): {text}" for k, (d, text) in RENDER_KEYS.items()
         )
+    if command != "bench":
+        raise ValueError(f"no key list for command {command!r}")
     from flatwm import bench
 
     lines = []
     for what in BENCH_KEYS:
         params = inspect.signature(getattr(bench, f"bench_{what}")).parameters
         lines.append(f"flatwm bench {what} keys (key=value), and out=PATH (the JSON written; default: printed):")
-        lines += [f"  {k} (default {params[k].default!r})" for k in params if k in BENCH_KEYS[what]]
+        for k in (k for k in params if k in BENCH_KEYS[what]):
+            default = params[k].default
+            shown = ",".join(default) if isinstance(default, tuple) else repr(default)  # as typed: presets=tiny,paper
+            lines.append(f"  {k} (default {shown})")
     return "\n".join(lines)
 
 
@@ -193,9 +198,7 @@ def cmd_render(overrides: Sequence[str]) -> int:
         raise ConfigError(f"flatwm render takes task=... and {sorted(set(RENDER_KEYS) - {'task'})}: {said}")
     values = {**{k: default for k, (default, _) in RENDER_KEYS.items() if default is not None}, **given}
     for key in ("seed", "steps", "width", "height"):  # checked before the scene is built
-        low = 1 if key in ("width", "height") else 0
-        if isinstance(values[key], bool) or not isinstance(values[key], int) or values[key] < low:
-            raise ConfigError(f"{key} must be an integer >= {low}, got {values[key]!r}")
+        check_value(key, values[key], at_least(1 if key in ("width", "height") else 0), integer=True)
     env = make(str(values["task"]), int(values["seed"]))
     if not hasattr(env, "render"):
         env.close()
@@ -236,8 +239,8 @@ def cmd_bench(overrides: Sequence[str]) -> int:
         kind = type(defaults[key].default)  # each bench argument has the type of its default
         if isinstance(value, bool) != (kind is bool) or not isinstance(value, (int, float) if kind is float else kind):
             raise ConfigError(f"bench {what}: {key} must be of type {kind.__name__}, got {value!r}")
-        if key in BENCH_MINIMA and value < BENCH_MINIMA[key]:
-            raise ConfigError(f"bench {what}: {key} must be >= {BENCH_MINIMA[key]}, got {value!r}")
+        if key in BENCH_MINIMA:
+            check_value(key, value, at_least(BENCH_MINIMA[key]))
     result = getattr(bench, f"bench_{what}")(**values)
     text = json.dumps(result, indent=2)
     if out:

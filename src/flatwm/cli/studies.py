@@ -7,7 +7,7 @@ import math
 import sys
 from pathlib import Path
 
-from flatwm.config import ConfigError
+from flatwm.config import ConfigError, at_least, check_value
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
@@ -15,17 +15,17 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from flatwm.experiments.local import STOP_GRACE, default_workers, progress_table, run_local, state_of, summary
     from flatwm.experiments.spec import check_tasks
 
-    for flag, value, low, accepted in (
-        ("--workers", args.workers, 0, "runs at once >= 1, or 0 for cores / threads"),
-        ("--threads", args.threads, -1, "threads per run >= 1, 0 for torch's default, or -1 to follow free cores"),
-        ("--retries", args.retries, 0, "further attempts >= 0"),
-        ("--gpus", args.gpus, 0, "GPUs per run >= 0"),
-    ):
-        if not (value >= low and math.isfinite(value)):
-            raise ConfigError(f"{flag} {value}: expected {accepted}")
+    threads = (
+        at_least(1)  # Ray reserves whole CPUs for a task
+        if args.engine == "ray"
+        else (lambda v: v >= -1, ">= 1, 0 (torch's default) or -1 (follow the free cores)")
+    )
+    check_value("--workers", args.workers, (lambda v: v >= 0, ">= 1, or 0 (cores / threads)"), integer=True)
+    check_value("--threads", args.threads, threads, integer=True)
+    check_value("--retries", args.retries, at_least(0), integer=True)
+    check_value("--gpus", args.gpus, at_least(0))
     grace = STOP_GRACE if args.grace is None else args.grace
-    if not (grace >= 0 and math.isfinite(grace)):
-        raise ConfigError(f"--grace {args.grace}: expected seconds >= 0")
+    check_value("--grace", grace, at_least(0))
     spec = load_spec(Path(args.spec))
     runs = expand(spec, Path(args.out))
     for note in check_tasks(runs):
@@ -87,7 +87,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
         "open_loop": args.open_loop,
         "open_loop_windows": args.open_loop_windows,
     }
-    check_settings(**settings)  # once, before any run is read
+    check_settings(**settings, label=lambda name: {"radii": "--rho"}.get(name, "--" + name.replace("_", "-")))
     runs = find_runs(Path(args.path), args.checkpoint)
     common = None
     if "common" in splits:

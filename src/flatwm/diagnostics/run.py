@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from flatwm.agents import agent_module
-from flatwm.config import from_dict
+from flatwm.config import at_least, check_value, from_dict
 from flatwm.diagnostics._params import param_list
 from flatwm.diagnostics.density import density, hessian_spectrum_slq
 from flatwm.diagnostics.heldout import fixed_windows, rollout_errors
@@ -222,27 +222,28 @@ def check_settings(
     spread_batches: int,
     open_loop: int,
     open_loop_windows: int,
+    label: Callable[[str], str] = str,
 ) -> None:
-    """Refuse, naming the first bad one, settings that would fail every run alike: ``flatwm
-    diagnose`` checks them once, before it reads a run."""
+    """Refuse, naming the first bad one (``label(name)``: as the caller spells it), settings that
+    would fail every run alike: ``flatwm diagnose`` checks them once, before it reads a run."""
     bad_radii = invalid_radii(radii)
     if bad_radii:
-        raise ValueError(f"R1 radii must be finite and >= 0, got {bad_radii}")
+        raise ValueError(f"{label('radii')}: R1 radii must be finite and >= 0, got {bad_radii}")
     bad = [s for s in splits if s not in SPLITS]
     if bad or not splits:
-        raise ValueError(f"splits must be some of {list(SPLITS)}, got {list(splits)}")
+        raise ValueError(f"{label('splits')} must be some of {list(SPLITS)}, got {list(splits)}")
     least = {
-        "k": (k, 1),
-        "max_iter": (max_iter, max(k, 1) if isinstance(k, int) else 1),
-        "common_episodes": (common_episodes, 1),
-        "theorem_episodes": (theorem_episodes, 0),
-        "spread_batches": (spread_batches, 1),
-        "open_loop (0: none)": (open_loop, 0),
-        "open_loop_windows": (open_loop_windows, 1),
+        "k": (k, at_least(1)),
+        "max_iter": (max_iter, at_least(max(k, 1) if isinstance(k, int) else 1)),
+        "theorem_episodes": (theorem_episodes, (lambda v: v >= 0, ">= 0 (0: none)")),
+        "spread_batches": (spread_batches, at_least(1)),
+        "open_loop": (open_loop, (lambda v: v >= 0, ">= 0 (0: none)")),
+        "open_loop_windows": (open_loop_windows, at_least(1)),
     }
-    for name, (value, low) in least.items():
-        if not (isinstance(value, int) and not isinstance(value, bool) and value >= low):
-            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    if "common" in splits:  # the episodes a missing common dataset is collected with
+        least["common_episodes"] = (common_episodes, at_least(1))
+    for name, (value, rule) in least.items():
+        check_value(label(name), value, rule, integer=True)
 
 
 def diagnose_run(

@@ -38,6 +38,10 @@ def run_ray(
     every: float = 60.0,
 ) -> list[Outcome]:
     """As :func:`flatwm.experiments.local.run_local`, each run a Ray task."""
+    if threads_per_run < 1 or retries < 0:  # Ray reserves whole CPUs; no attempt would be made
+        raise ValueError(
+            f"run_ray needs threads >= 1 and retries >= 0, got threads={threads_per_run}, retries={retries}"
+        )
     try:
         import ray
     except ImportError as err:
