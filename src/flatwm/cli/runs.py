@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from flatwm.cli.common import _config, with_official_keys
-from flatwm.config import ConfigError, at_least, build, check_value, parse_overrides
+from flatwm.cli.common import _agent_help, _config, with_official_keys
+from flatwm.config import ConfigError, RunConfig, at_least, build, check_value, help_lines, parse_overrides
 
 
 def cmd_train(overrides: Sequence[str]) -> int:
@@ -126,12 +127,7 @@ BENCH_KEYS = {
 BENCH_MINIMA = {"repeats": 1, "warmup": 0, "threads": 1, "batch_size": 1, "model_size": 1, "rho": 0}
 
 # what flatwm eval may change of a run's saved config (the checkpoint's own values are the defaults)
-EVAL_KEYS = {
-    "eval_episodes": "episodes to evaluate",
-    "seed": "seed of the evaluation's environment and planner",
-    "device": "cpu, cuda, cuda:N",
-    "threads": "torch threads",
-}
+EVAL_KEYS = ("eval_episodes", "seed", "device", "threads")
 
 # flatwm render's keys: (default, help); None: required
 RENDER_KEYS: dict[str, tuple[object, str]] = {
@@ -146,9 +142,6 @@ RENDER_KEYS: dict[str, tuple[object, str]] = {
 
 def keys_help(command: str, overrides: Sequence[str]) -> str:
     """What ``flatwm COMMAND --help`` lists: each key the command takes, with its default."""
-    from flatwm.cli.common import _agent_help
-    from flatwm.config import help_lines
-
     if command in ("train", "describe"):
         return _agent_help(overrides)
     if command in ("collect", "offline"):
@@ -158,11 +151,12 @@ def keys_help(command: str, overrides: Sequence[str]) -> str:
         lines = help_lines(CollectConfig) if command == "collect" else help_lines(OfflineConfig, skip=ONLINE_ONLY)
         return "keys (key=value):\n" + "\n".join(lines)
     if command == "eval":
+        helps = {f.name: f.metadata["help"] for f in dataclasses.fields(RunConfig)}  # the keys' own help
         return "keys (key=value):\n" + "\n".join(
             [
                 "  checkpoint (required): a run's checkpoint.pt or its directory, or an official TD-MPC2 .pt",
                 "  video (default: none): write the first episode to this .mp4",
-                *(f"  {k} (default: the run's own): {text}" for k, text in EVAL_KEYS.items()),
+                *(f"  {k} (default: the run's own): {helps[k]}" for k in EVAL_KEYS),
                 "  task (required), model_size, ... (default: what its tensors fix): an official TD-MPC2 .pt,"
                 " which records no config, takes train's keys",
             ]
@@ -199,16 +193,16 @@ def cmd_render(overrides: Sequence[str]) -> int:
     values = {**{k: default for k, (default, _) in RENDER_KEYS.items() if default is not None}, **given}
     for key in ("seed", "steps", "width", "height"):  # checked before the scene is built
         check_value(key, values[key], at_least(1 if key in ("width", "height") else 0), integer=True)
-    env = make(str(values["task"]), int(values["seed"]))
+    env = make(str(values["task"]), values["seed"])
     if not hasattr(env, "render"):
         env.close()
         raise ConfigError(f"{env.name} has no renderer; flatwm render draws the dmc/, atari/ and humanoidbench/ tasks")
     try:
         env.reset()
-        rng = np.random.default_rng(int(values["seed"]))
-        for _ in range(int(values["steps"])):  # random actions first, to show a moving robot
+        rng = np.random.default_rng(values["seed"])
+        for _ in range(values["steps"]):  # random actions first, to show a moving robot
             env.step(rng.uniform(-1, 1, env.action_dim))
-        frame = env.render(int(values["width"]), int(values["height"]))
+        frame = env.render(values["width"], values["height"])
     finally:
         env.close()
     import matplotlib.pyplot as plt

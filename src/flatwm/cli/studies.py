@@ -87,7 +87,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
         "open_loop": args.open_loop,
         "open_loop_windows": args.open_loop_windows,
     }
-    check_settings(**settings, label=lambda name: {"radii": "--rho"}.get(name, "--" + name.replace("_", "-")))
+    check_settings(**settings, label=lambda name: "--" + name.replace("_", "-"))  # --rho is checked above
     runs = find_runs(Path(args.path), args.checkpoint)
     common = None
     if "common" in splits:

@@ -228,13 +228,13 @@ def check_settings(
     would fail every run alike: ``flatwm diagnose`` checks them once, before it reads a run."""
     bad_radii = invalid_radii(radii)
     if bad_radii:
-        raise ValueError(f"{label('radii')}: R1 radii must be finite and >= 0, got {bad_radii}")
+        raise ValueError(f"R1 radii must be finite and >= 0, got {bad_radii}")
     bad = [s for s in splits if s not in SPLITS]
     if bad or not splits:
         raise ValueError(f"{label('splits')} must be some of {list(SPLITS)}, got {list(splits)}")
     least = {
         "k": (k, at_least(1)),
-        "max_iter": (max_iter, at_least(max(k, 1) if isinstance(k, int) else 1)),
+        "max_iter": (max_iter, at_least(k)),  # checked after k, so k is a valid count by then
         "theorem_episodes": (theorem_episodes, (lambda v: v >= 0, ">= 0 (0: none)")),
         "spread_batches": (spread_batches, at_least(1)),
         "open_loop": (open_loop, (lambda v: v >= 0, ">= 0 (0: none)")),
